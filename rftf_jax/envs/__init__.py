@@ -1,0 +1,57 @@
+"""The playtable environment: `make_env(scenes="ABCD", impl=None)`."""
+
+from rftf_jax.envs.layouts import SCENES, layout, parse_scenes
+from rftf_jax.envs.playtable import (
+    SURFACES,
+    EnvConfig,
+    EnvState,
+    Observation,
+    PlaytableEnv,
+    SceneInfo,
+)
+
+
+def warp_available() -> bool:
+    """Whether MJX's Warp implementation (the `warp` extra) can be imported."""
+    try:
+        import mujoco_warp  # noqa: F401
+    except ImportError:
+        try:
+            import warp  # noqa: F401
+            from mujoco.mjx.third_party import mujoco_warp  # noqa: F401
+        except ImportError:
+            return False
+    return True
+
+
+def default_impl() -> str:
+    """The MJX implementation to use here, chosen by measurement (docs/benchmarks.md): on a CPU,
+    Warp when installed (4 envs: 169 ms vs 875 ms a control step, and a 5x faster compile); on a GPU,
+    the JAX implementation."""
+    import jax
+
+    if jax.default_backend() == "cpu" and warp_available():
+        return "warp"
+    return "jax"
+
+
+def make_env(scenes: str = "ABCD", impl: str | None = None, config: EnvConfig | None = None) -> PlaytableEnv:
+    """Builds the playtable for a subset of "ABCD" with MJX implementation `impl` ("jax" or "warp";
+    None picks `default_impl()`)."""
+    return PlaytableEnv(scenes, impl or default_impl(), config)
+
+
+__all__ = [
+    "SCENES",
+    "SURFACES",
+    "EnvConfig",
+    "EnvState",
+    "Observation",
+    "PlaytableEnv",
+    "SceneInfo",
+    "default_impl",
+    "warp_available",
+    "layout",
+    "make_env",
+    "parse_scenes",
+]

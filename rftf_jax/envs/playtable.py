@@ -1,0 +1,574 @@
+"""The Panda playtable as a pure environment: `reset(key, scene_id, init) -> EnvState`,
+`step(state, action) -> EnvState`, for one env (callers vmap).
+
+One MjModel serves all four scenes. What differs per scene is data, looked up by `state.scene_id`
+inside `step`: fixture mounts are mocap bodies (their `mocap_pos` lives in `mjx.Data`), block sizes are
+a per-scene `geom_size` table swapped into the model. So a single `jax.vmap` steps envs of A, B, C and
+D together with no per-env model copies.
+
+Scene ids are global: A=0, B=1, C=2, D=3, whatever subset the env was made for; the subset only
+restricts `sample_scene`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from rftf_jax.envs import controller, layouts
+
+SCENE_DIR = Path(__file__).resolve().parents[2] / "scenes"
+SCENE_XML = SCENE_DIR / "playtable.xml"
+
+ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
+FIXTURE_JOINTS = ("base__slide", "base__drawer", "base__button", "base__switch")
+BLOCK_BODIES = ("block_red", "block_blue", "block_pink")
+BLOCK_GEOMS = ("red_block", "blue_block", "pink_block")
+HANDLE_GEOMS = ("drawer_handle", "slider_handle", "button_cap", "switch_handle")
+# What a block can touch, in the column order of `SceneInfo.contacts`.
+SURFACES = ("robot", "table", "slider", "drawer", "red", "blue", "pink")
+_SURFACE_OF_GEOM = {
+    "left_pad": "robot",
+    "right_pad": "robot",
+    "hand_capsule": "robot",
+    "table_top": "table",
+    "slider_shelf": "slider",
+    "drawer_bottom": "drawer",
+    "red_block": "red",
+    "blue_block": "blue",
+    "pink_block": "pink",
+}
+
+# CALVIN's initial arm configuration (calvin_facts.md).
+INITIAL_JOINTS = (
+    -1.21779206,
+    1.03987646,
+    2.11978261,
+    -2.34205014,
+    -0.87015947,
+    1.64119353,
+    0.55344866,
+)
+# Franka's joint speed limits (rad/s); IK steps are clipped to what one control step allows.
+JOINT_SPEED = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)
+FINGER_OPEN = 0.04
+
+# Fixture thresholds: the middle of each travel (calvin_facts.md).
+BUTTON_MIDDLE = 0.0125
+# A press counts once: the button re-arms only after it comes back above this depth, so a pressing
+# finger that chatters around the middle does not toggle the LED again (CALVIN's edge trigger has no
+# such guard; contact chatter in MJX made it necessary).
+BUTTON_RELEASE = 0.005
+SWITCH_MIDDLE = 0.055
+SLIDER_MIDDLE = 0.175
+DRAWER_MIDDLE = 0.1375
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Environment settings.
+
+    Attributes:
+      control_hz: control rate; the XML timestep must divide its period.
+      pos_scale: metres per unit of the position part of a cartesian_rel action (CALVIN: 0.02).
+      rot_scale: radians per unit of the rotation part (CALVIN: 0.05).
+      joint_scale: radians per unit of a joint-space action.
+      action_mode: "cartesian" (CALVIN's 7-D cartesian_rel) or "joint" (7 joint deltas + gripper).
+      ik_damping: damping of the least-squares IK.
+      max_lead: the target position stays within this distance (m) of the tcp, so that a blocked arm
+        does not wind up an ever larger target (CALVIN accumulates the target without bound).
+      workspace_lo, workspace_hi: box (world m) the target position is clipped to.
+    """
+
+    control_hz: float = 30.0
+    pos_scale: float = 0.02
+    rot_scale: float = 0.05
+    joint_scale: float = 0.05
+    action_mode: str = "cartesian"
+    ik_damping: float = 0.05
+    max_lead: float = 0.06
+    workspace_lo: tuple[float, float, float] = (-0.5, -0.6, 0.26)
+    workspace_hi: tuple[float, float, float] = (0.5, 0.25, 0.85)
+
+
+@struct.dataclass
+class SceneInfo:
+    """What task rules need, for one env.
+
+    Attributes:
+      slider, drawer, button, switch: [] joint positions of base__slide, base__drawer, base__button,
+        base__switch.
+      led, lightbulb: [] int32 logical light states (0 off, 1 on).
+      block_pos: [3, 3] red, blue, pink block positions (world).
+      block_quat: [3, 4] orientations (w, x, y, z).
+      block_euler: [3, 3] orientations as CALVIN's (roll, pitch, yaw).
+      block_linvel: [3, 3] linear velocities (world).
+      block_angvel: [3, 3] angular velocities (body frame, as MuJoCo's free joint).
+      contacts: [3, 7] bool, block b touches surface s (`SURFACES` order: robot, table, slider shelf,
+        drawer bottom, red, blue, pink block).
+      tcp_pos: [3] tool centre point (world).
+      gripper_width: [] finger opening (m), 0..0.08.
+    """
+
+    slider: jax.Array
+    drawer: jax.Array
+    button: jax.Array
+    switch: jax.Array
+    led: jax.Array
+    lightbulb: jax.Array
+    block_pos: jax.Array
+    block_quat: jax.Array
+    block_euler: jax.Array
+    block_linvel: jax.Array
+    block_angvel: jax.Array
+    contacts: jax.Array
+    tcp_pos: jax.Array
+    gripper_width: jax.Array
+
+
+@struct.dataclass
+class Observation:
+    """A policy's observation, CALVIN's vectors plus the layout.
+
+    Attributes:
+      robot_obs: [15] tcp pos (3), tcp euler (3), gripper width (1), arm joints (7), last gripper
+        action (1).
+      scene_obs: [24] slider, drawer, button, switch, lightbulb, green LED, then red, blue, pink block
+        each pos (3) + euler (3).
+      layout: [12] world positions of the drawer handle, slider handle, button and switch handle
+        (what CALVIN's policies see through their cameras).
+    """
+
+    robot_obs: jax.Array
+    scene_obs: jax.Array
+    layout: jax.Array
+
+
+@struct.dataclass
+class EnvState:
+    """State of one env.
+
+    Attributes:
+      data: the MJX physics data.
+      obs: the observation after the last step.
+      info: task-relevant state after the last step.
+      scene_id: [] int32, global scene index (A=0 .. D=3).
+      target_pos: [3] Cartesian target of the tcp.
+      target_euler: [3] target orientation (roll, pitch, yaw), accumulated as CALVIN does.
+      last_gripper: [] the last gripper action, -1 (close) or +1 (open).
+      button_latched: [] bool, the button went past its middle and has not been released yet.
+      step: [] int32 control steps since reset.
+    """
+
+    data: mjx.Data
+    obs: Observation
+    info: SceneInfo
+    scene_id: jax.Array
+    target_pos: jax.Array
+    target_euler: jax.Array
+    last_gripper: jax.Array
+    button_latched: jax.Array
+    step: jax.Array
+
+
+def _ids(m: mujoco.MjModel, kind: mujoco.mjtObj, names) -> np.ndarray:
+    out = np.array([mujoco.mj_name2id(m, kind, n) for n in names], dtype=np.int32)
+    missing = [n for n, i in zip(names, out, strict=True) if i < 0]
+    if missing:
+        raise ValueError(f"scene XML lacks {missing}")
+    return out
+
+
+def load_mj_model() -> mujoco.MjModel:
+    """The base MjModel (scene A as written in scenes/playtable.xml)."""
+    if not SCENE_XML.exists():
+        raise FileNotFoundError(f"scene file missing: {SCENE_XML}")
+    return mujoco.MjModel.from_xml_path(str(SCENE_XML))
+
+
+class PlaytableEnv:
+    """The batched-by-vmap playtable. Build with `rftf_jax.envs.make_env`.
+
+    Attributes:
+      scenes: the scene subset ("ABC", "D", ...) that `sample_scene` draws from.
+      impl: MJX implementation, "jax" or "warp".
+      n_substeps: physics steps per control step.
+      action_size: 7 (cartesian) or 8 (joint).
+    """
+
+    def __init__(self, scenes: str = "ABCD", impl: str = "jax", config: EnvConfig | None = None):
+        self.scenes = layouts.parse_scenes(scenes)
+        if impl not in ("jax", "warp"):
+            raise ValueError(f"impl must be 'jax' or 'warp', got {impl!r}")
+        self.impl = impl
+        if impl == "warp":
+            import warp
+
+            warp.config.log_level = warp.LOG_WARNING  # its per-kernel load lines drown the progress output
+        self.config = config or EnvConfig()
+        if self.config.action_mode not in ("cartesian", "joint"):
+            raise ValueError(f"action_mode must be 'cartesian' or 'joint', got {self.config.action_mode!r}")
+        self.action_size = 7 if self.config.action_mode == "cartesian" else 8
+
+        m = load_mj_model()
+        self._mj_model = m
+        ctrl_dt = 1.0 / self.config.control_hz
+        n_sub = ctrl_dt / m.opt.timestep
+        if abs(n_sub - round(n_sub)) > 1e-6:
+            raise ValueError(f"timestep {m.opt.timestep} does not divide the control period {ctrl_dt}")
+        self.n_substeps = int(round(n_sub))
+        self.ctrl_dt = ctrl_dt
+
+        # Every name is looked up once, here; traced code only sees these arrays.
+        arm_j = _ids(m, mujoco.mjtObj.mjOBJ_JOINT, ARM_JOINTS)
+        finger_j = _ids(m, mujoco.mjtObj.mjOBJ_JOINT, FINGER_JOINTS)
+        fixture_j = _ids(m, mujoco.mjtObj.mjOBJ_JOINT, FIXTURE_JOINTS)
+        self._arm_qadr = m.jnt_qposadr[arm_j]
+        self._arm_dadr = m.jnt_dofadr[arm_j]
+        self._finger_qadr = m.jnt_qposadr[finger_j]
+        self._fixture_qadr = m.jnt_qposadr[fixture_j]
+        self._joint_lo = m.jnt_range[arm_j, 0]
+        self._joint_hi = m.jnt_range[arm_j, 1]
+        block_bodies = _ids(m, mujoco.mjtObj.mjOBJ_BODY, BLOCK_BODIES)
+        self._block_body = block_bodies
+        block_joint = m.body_jntadr[block_bodies]
+        self._block_qadr = m.jnt_qposadr[block_joint]
+        self._block_dadr = m.jnt_dofadr[block_joint]
+        self._block_geom = _ids(m, mujoco.mjtObj.mjOBJ_GEOM, BLOCK_GEOMS)
+        self._handle_geom = _ids(m, mujoco.mjtObj.mjOBJ_GEOM, HANDLE_GEOMS)
+        self._tcp_site = int(_ids(m, mujoco.mjtObj.mjOBJ_SITE, ("tcp",))[0])
+        self._tcp_body = int(m.site_bodyid[self._tcp_site])
+        mount_bodies = _ids(m, mujoco.mjtObj.mjOBJ_BODY, layouts.MOUNTS)
+        self._mount_mocap = m.body_mocapid[mount_bodies]
+        if (self._mount_mocap < 0).any():
+            raise ValueError("every fixture mount must be a mocap body")
+        self._contact_index = self._contact_sensor_index(m)
+
+        # Per-scene tables, indexed by the global scene id.
+        all_layouts = [layouts.layout(s) for s in layouts.SCENES]
+        mocap = np.tile(m.body_pos[m.body_mocapid >= 0][None], (4, 1, 1))
+        mocap_order = np.argsort(m.body_mocapid[m.body_mocapid >= 0])
+        mocap = mocap[:, mocap_order]
+        geom_size = np.tile(m.geom_size[None], (4, 1, 1))
+        geom_rbound = np.tile(m.geom_rbound[None], (4, 1))
+        for s, lay in enumerate(all_layouts):
+            mocap[s, self._mount_mocap] = lay.mounts
+            geom_size[s, self._block_geom] = lay.block_half_sizes
+            geom_rbound[s, self._block_geom] = np.linalg.norm(lay.block_half_sizes, axis=-1)
+        self._layouts = all_layouts
+        self._scene_mocap = jnp.asarray(mocap, dtype=jnp.float32)
+        self._scene_geom_size = jnp.asarray(geom_size, dtype=jnp.float32)
+        self._scene_geom_rbound = jnp.asarray(geom_rbound, dtype=jnp.float32)
+        self._scene_regions = jnp.asarray(np.stack([lay.regions for lay in all_layouts]), jnp.float32)
+        self._scene_block_half = jnp.asarray(
+            np.stack([lay.block_half_sizes for lay in all_layouts]), jnp.float32
+        )
+        self._subset_ids = jnp.asarray([layouts.SCENES.index(s) for s in self.scenes], jnp.int32)
+
+        self._mjx_model = mjx.put_model(m, impl=impl)
+        # Warp preallocates contact and constraint rows per env; the explicit pairs bound how many
+        # contacts can be active (box-box pairs give up to 8), and each pyramidal contact takes 4 rows.
+        sizes = {"naconmax": 96, "njmax": 400} if impl == "warp" else {}
+        self._data0 = mjx.make_data(m, impl=impl, **sizes)
+        self._qpos0 = jnp.asarray(m.qpos0, jnp.float32)
+
+    # ----------------------------------------------------------------------------------------------
+    # Construction helpers
+
+    @staticmethod
+    def _contact_sensor_index(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For every (block, surface) that a contact sensor watches: (sensor adr, block, surface)."""
+        adr, block, surface = [], [], []
+        block_names = {"red_block": 0, "blue_block": 1, "pink_block": 2}
+        for i in range(m.nsensor):
+            if m.sensor_type[i] != mujoco.mjtSensor.mjSENS_CONTACT:
+                continue
+            g1 = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, m.sensor_objid[i])
+            g2 = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, m.sensor_refid[i])
+            for a, b in ((g1, g2), (g2, g1)):
+                if a in block_names:
+                    adr.append(m.sensor_adr[i])
+                    block.append(block_names[a])
+                    surface.append(SURFACES.index(_SURFACE_OF_GEOM[b]))
+        return np.array(adr), np.array(block), np.array(surface)
+
+    def mj_model_for(self, scene: str) -> mujoco.MjModel:
+        """A plain `mujoco.MjModel` with one scene's layout, for native MuJoCo checks and rendering."""
+        lay = layouts.layout(scene)
+        m = load_mj_model()
+        mocap_bodies = np.flatnonzero(m.body_mocapid >= 0)
+        body_of_mocap = mocap_bodies[np.argsort(m.body_mocapid[mocap_bodies])]
+        m.body_pos[body_of_mocap[self._mount_mocap]] = lay.mounts
+        m.geom_size[self._block_geom] = lay.block_half_sizes
+        m.geom_rbound[self._block_geom] = np.linalg.norm(lay.block_half_sizes, axis=-1)
+        table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table_top")
+        m.geom_rgba[table] = lay.table_rgba
+        return m
+
+    @property
+    def mj_model(self) -> mujoco.MjModel:
+        return self._mj_model
+
+    @property
+    def mjx_model(self) -> mjx.Model:
+        return self._mjx_model
+
+    @staticmethod
+    def scene_id(scene: str) -> int:
+        """Global index of a scene letter (A=0 .. D=3)."""
+        if scene not in layouts.SCENES:
+            raise ValueError(f"unknown scene {scene!r}: choose one of {', '.join(layouts.SCENES)}")
+        return layouts.SCENES.index(scene)
+
+    def sample_scene(self, key: jax.Array) -> jax.Array:
+        """[] int32: a scene id drawn uniformly from this env's subset."""
+        return jax.random.choice(key, self._subset_ids)
+
+    def model_for_scene(self, scene_id: jax.Array) -> mjx.Model:
+        """The mjx.Model with scene `scene_id`'s block sizes (traceable: scene_id may be traced)."""
+        return self._mjx_model.replace(
+            geom_size=self._scene_geom_size[scene_id],
+            geom_rbound=self._scene_geom_rbound[scene_id],
+        )
+
+    # ----------------------------------------------------------------------------------------------
+    # Reset
+
+    def reset(self, key: jax.Array, scene_id: jax.Array, init: jax.Array | None = None) -> EnvState:
+        """Arm at CALVIN's initial joints, fixtures and blocks in a symbolic initial state.
+
+        Args:
+          key: PRNG key.
+          scene_id: [] int32 global scene id.
+          init: [8] int32 symbolic state codes (`rftf_jax.tasks.symbolic.encode_state`) or None for a
+            random CALVIN initial state. Blocks may start on the table or on either side of the
+            shelf; other locations are not initial states and are placed on the table.
+        Returns:
+          The initial EnvState.
+        """
+        from rftf_jax.tasks import symbolic  # the env's only dependency on tasks: the state codes
+
+        k_init, k_fix, k_blocks = jax.random.split(key, 3)
+        if init is None:
+            codes = jnp.asarray(symbolic.initial_state_codes(), jnp.int32)
+            init = codes[jax.random.randint(k_init, (), 0, codes.shape[0])]
+        init = jnp.asarray(init, jnp.int32)
+        sv = symbolic.STATE_VALUES
+        led = (init[symbolic.STATE_KEYS.index("led")] == sv["led"].index(1)).astype(jnp.int32)
+        bulb = (init[symbolic.STATE_KEYS.index("lightbulb")] == sv["lightbulb"].index(1)).astype(jnp.int32)
+        slider_left = init[symbolic.STATE_KEYS.index("slider")] == sv["slider"].index("left")
+        drawer_open = init[symbolic.STATE_KEYS.index("drawer")] == sv["drawer"].index("open")
+        loc_codes = init[jnp.asarray([symbolic.STATE_KEYS.index(f"{b}_block") for b in layouts.BLOCKS])]
+        region_of_code = np.zeros(len(sv["red_block"]), np.int32)
+        for r, name in enumerate(layouts.REGIONS):
+            region_of_code[sv["red_block"].index(name)] = r
+        regions = jnp.asarray(region_of_code)[loc_codes]
+
+        u = jax.random.uniform(k_fix, (3,))
+        slider = jnp.where(slider_left, 0.27 + 0.06 * u[0], 0.03 * u[0])
+        drawer = jnp.where(drawer_open, 0.2 + 0.05 * u[1], 0.02 * u[1])
+        switch = jnp.where(bulb == 1, 0.075 + 0.025 * u[2], 0.03 * u[2])
+        block_pos, block_quat = self._sample_blocks(k_blocks, scene_id, regions)
+
+        qpos = self._qpos0
+        qpos = qpos.at[self._arm_qadr].set(jnp.asarray(INITIAL_JOINTS, jnp.float32))
+        qpos = qpos.at[self._finger_qadr].set(FINGER_OPEN)
+        qpos = qpos.at[self._fixture_qadr].set(jnp.stack([slider, drawer, 0.0, switch]))
+        block_q = jnp.concatenate([block_pos, block_quat], axis=-1)  # [3, 7]
+        qpos = qpos.at[self._block_qadr[:, None] + np.arange(7)[None]].set(block_q)
+        ctrl = jnp.zeros(self._mj_model.nu, jnp.float32)
+        ctrl = ctrl.at[:7].set(jnp.asarray(INITIAL_JOINTS, jnp.float32)).at[7].set(FINGER_OPEN)
+
+        m = self.model_for_scene(scene_id)
+        data = self._data0.replace(
+            qpos=qpos,
+            qvel=jnp.zeros_like(self._data0.qvel),
+            ctrl=ctrl,
+            mocap_pos=self._scene_mocap[scene_id],
+        )
+        data = mjx.forward(m, data)
+        tcp_pos = data.site_xpos[self._tcp_site]
+        tcp_euler = controller.mat_to_euler(data.site_xmat[self._tcp_site].reshape(3, 3))
+        last_gripper = jnp.float32(1.0)
+        info = self._info(data, led, bulb)
+        return EnvState(
+            data=data,
+            obs=self._obs(data, info, last_gripper),
+            info=info,
+            scene_id=jnp.asarray(scene_id, jnp.int32),
+            target_pos=tcp_pos,
+            target_euler=tcp_euler,
+            last_gripper=last_gripper,
+            button_latched=jnp.bool_(False),
+            step=jnp.int32(0),
+        )
+
+    def _sample_blocks(self, key, scene_id, regions, candidates: int = 16):
+        """Block poses inside their spawn regions, without overlaps.
+
+        Draws `candidates` layouts at once and keeps the first whose blocks on a shared region keep
+        apart by their bounding circles (vectorised rejection sampling).
+        Returns: positions [3, 3], quaternions [3, 4].
+        """
+        k_xy, k_yaw = jax.random.split(key)
+        box = self._scene_regions[scene_id][regions]  # [3, 5]
+        half = self._scene_block_half[scene_id]  # [3, 3]
+        u = jax.random.uniform(k_xy, (candidates, 3, 2))
+        x = box[:, 0] + u[..., 0] * (box[:, 1] - box[:, 0])
+        y = box[:, 2] + u[..., 1] * (box[:, 3] - box[:, 2])
+        yaw = jax.random.uniform(k_yaw, (candidates, 3), minval=-0.5, maxval=0.5)
+        radius = jnp.linalg.norm(half[:, :2], axis=-1)
+        ok = jnp.ones(candidates, bool)
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            dist = jnp.hypot(x[:, i] - x[:, j], y[:, i] - y[:, j])
+            ok &= (regions[i] != regions[j]) | (dist > radius[i] + radius[j] + 0.01)
+        pick = jnp.argmax(ok)
+        z = box[:, 4] + half[:, 2] + 1e-3
+        pos = jnp.stack([x[pick], y[pick], z], axis=-1)
+        quat = jnp.stack(
+            [jnp.cos(0.5 * yaw[pick]), jnp.zeros(3), jnp.zeros(3), jnp.sin(0.5 * yaw[pick])],
+            axis=-1,
+        )
+        return pos, quat
+
+    # ----------------------------------------------------------------------------------------------
+    # Step
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        """One control step (1/30 s, `n_substeps` physics steps).
+
+        Args:
+          state: the current EnvState.
+          action: [7] cartesian_rel (dx, dy, dz, droll, dpitch, dyaw, gripper) in [-1, 1], or [8] joint
+            deltas + gripper in "joint" mode. Gripper < 0 closes, >= 0 opens.
+        Returns:
+          The next EnvState.
+        """
+        cfg = self.config
+        action = jnp.clip(action, -1.0, 1.0)
+        m = self.model_for_scene(state.scene_id)
+        d = state.data
+        gripper = jnp.where(action[-1] < 0.0, jnp.float32(-1.0), jnp.float32(1.0))
+        q = d.qpos[self._arm_qadr]
+
+        if cfg.action_mode == "cartesian":
+            tcp = d.site_xpos[self._tcp_site]
+            lead = state.target_pos + cfg.pos_scale * action[:3] - tcp
+            lead = lead * jnp.minimum(1.0, cfg.max_lead / (jnp.linalg.norm(lead) + 1e-9))
+            target_pos = jnp.clip(tcp + lead, jnp.asarray(cfg.workspace_lo), jnp.asarray(cfg.workspace_hi))
+            target_euler = state.target_euler + cfg.rot_scale * action[3:6]
+            q_target = q + self._ik(m, d, target_pos, target_euler)
+        else:
+            target_pos, target_euler = state.target_pos, state.target_euler
+            q_target = d.ctrl[:7] + cfg.joint_scale * action[:7]
+        q_target = jnp.clip(q_target, self._joint_lo, self._joint_hi)
+        finger = jnp.where(gripper > 0.0, FINGER_OPEN, 0.0)
+        d = d.replace(ctrl=jnp.concatenate([q_target, finger[None]]))
+
+        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(m, x), d)
+        # mjx.step leaves kinematics at the start of its last substep; refresh them so that the
+        # observation, the task info and the next IK step agree with qpos.
+        d = mjx.com_pos(m, mjx.kinematics(m, d))
+
+        button = d.qpos[self._fixture_qadr[2]]
+        pressed = ~state.button_latched & (button >= BUTTON_MIDDLE)
+        latched = (state.button_latched | pressed) & (button >= BUTTON_RELEASE)
+        led = jnp.where(pressed, 1 - state.info.led, state.info.led)
+        bulb = (d.qpos[self._fixture_qadr[3]] > SWITCH_MIDDLE).astype(jnp.int32)
+        if cfg.action_mode == "joint":
+            target_pos = d.site_xpos[self._tcp_site]
+            target_euler = controller.mat_to_euler(d.site_xmat[self._tcp_site].reshape(3, 3))
+        info = self._info(d, led, bulb)
+        return state.replace(
+            data=d,
+            obs=self._obs(d, info, gripper),
+            info=info,
+            target_pos=target_pos,
+            target_euler=target_euler,
+            last_gripper=gripper,
+            button_latched=latched,
+            step=state.step + 1,
+        )
+
+    def _ik(self, m: mjx.Model, d: mjx.Data, target_pos, target_euler) -> jax.Array:
+        """[7] joint displacement toward the target pose by damped least squares on MJX's Jacobian,
+        clipped to what Franka's joint speed limits allow in one control step."""
+        tcp = d.site_xpos[self._tcp_site]
+        jacp, jacr = mjx.jac(m, d, tcp, self._tcp_body)  # [nv, 3] each
+        jac = jnp.concatenate([jacp[self._arm_dadr].T, jacr[self._arm_dadr].T], axis=0)  # [6, 7]
+        rot = d.site_xmat[self._tcp_site].reshape(3, 3)
+        err = jnp.concatenate(
+            [
+                target_pos - tcp,
+                controller.rotation_error(controller.euler_to_mat(target_euler), rot),
+            ]
+        )
+        dq = controller.dls_step(jac, err, self.config.ik_damping)
+        limit = jnp.asarray(JOINT_SPEED, jnp.float32) * self.ctrl_dt
+        return jnp.clip(dq, -limit, limit)
+
+    # ----------------------------------------------------------------------------------------------
+    # Observation and info
+
+    def _info(self, d: mjx.Data, led: jax.Array, bulb: jax.Array) -> SceneInfo:
+        fix = d.qpos[self._fixture_qadr]
+        block_quat = d.xquat[self._block_body]
+        dadr = self._block_dadr[:, None] + np.arange(6)[None]
+        block_vel = d.qvel[dadr]
+        adr, b, s = self._contact_index
+        found = d.sensordata[adr] > 0
+        contacts = jnp.zeros((3, len(SURFACES)), bool).at[b, s].max(found)
+        return SceneInfo(
+            slider=fix[0],
+            drawer=fix[1],
+            button=fix[2],
+            switch=fix[3],
+            led=jnp.asarray(led, jnp.int32),
+            lightbulb=jnp.asarray(bulb, jnp.int32),
+            block_pos=d.xpos[self._block_body],
+            block_quat=block_quat,
+            block_euler=jax.vmap(controller.quat_to_euler)(block_quat),
+            block_linvel=block_vel[:, :3],
+            block_angvel=block_vel[:, 3:],
+            contacts=contacts,
+            tcp_pos=d.site_xpos[self._tcp_site],
+            gripper_width=d.qpos[self._finger_qadr].sum(),
+        )
+
+    def _obs(self, d: mjx.Data, info: SceneInfo, last_gripper: jax.Array) -> Observation:
+        tcp_euler = controller.mat_to_euler(d.site_xmat[self._tcp_site].reshape(3, 3))
+        robot_obs = jnp.concatenate(
+            [
+                info.tcp_pos,
+                tcp_euler,
+                info.gripper_width[None],
+                d.qpos[self._arm_qadr],
+                jnp.asarray(last_gripper, jnp.float32)[None],
+            ]
+        )
+        scene_obs = jnp.concatenate(
+            [
+                jnp.stack([info.slider, info.drawer, info.button, info.switch]),
+                jnp.stack([info.lightbulb, info.led]).astype(jnp.float32),
+                jnp.concatenate([info.block_pos, info.block_euler], axis=-1).reshape(-1),
+            ]
+        )
+        return Observation(
+            robot_obs=robot_obs,
+            scene_obs=scene_obs,
+            layout=d.geom_xpos[self._handle_geom].reshape(-1),
+        )
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_env(scenes: str, impl: str, config: EnvConfig) -> PlaytableEnv:
+    return PlaytableEnv(scenes, impl, config)

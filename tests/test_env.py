@@ -1,0 +1,238 @@
+"""The playtable: layouts, the batched step, agreement with native MuJoCo, IK, button, grasp.
+
+All envs of one batch hold scenes A, B, C, D (ids 0..3), so every test also exercises the per-env
+layout. Compiled functions are shared through module-scoped fixtures.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from rftf_jax.envs import SCENES, layout, make_env, scripted
+from rftf_jax.envs.playtable import BUTTON_MIDDLE
+from rftf_jax.tasks import symbolic
+
+B = 4
+SCENE_IDS = jnp.arange(B) % 4
+
+INIT = symbolic.encode_state(
+    dict(
+        led=0,
+        lightbulb=0,
+        slider="right",
+        drawer="closed",
+        red_block="table",
+        blue_block="slider_left",
+        pink_block="slider_right",
+        grasped=0,
+    )
+)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env("ABCD")
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(0, 0, None)))
+    step = jax.jit(jax.vmap(env.step))
+    return reset, step
+
+
+@pytest.fixture(scope="module")
+def start(fns):
+    reset, _ = fns
+    return reset(jax.random.split(jax.random.PRNGKey(0), B), SCENE_IDS, jnp.asarray(INIT))
+
+
+def run(step, state, policy, n):
+    """Steps `policy(state, t) -> [B, A]` for n control steps; returns the states after each step."""
+    policy = jax.jit(policy)
+    out = []
+    for t in range(n):
+        state = step(state, policy(state, jnp.int32(t)))
+        out.append(state)
+    return out
+
+
+def test_bad_input_is_rejected():
+    with pytest.raises(ValueError, match="unknown scene"):
+        layout("E")
+    with pytest.raises(ValueError, match="subset"):
+        make_env("ABX")
+    with pytest.raises(ValueError, match="impl"):
+        make_env("A", impl="cuda")
+
+
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_fixtures_sit_where_calvin_puts_them(env, scene):
+    """Joint origins of the native model of each layout, against calvin_facts.md (desk frame x 0.8)."""
+    desk = {
+        "A": {"base__button": (-0.35, -0.15, 0.575), "base__switch": (0.375, 0.076, 0.619),
+              "base__slide": (-0.125, 0.094, 0.669), "base__drawer": (0.125, 0, 0.4),
+              "led": (-0.35, 0.2, 0.81), "lightbulb": (0.375, 0.165, 0.81)},
+        "B": {"base__button": (0.35, -0.15, 0.575), "base__switch": (-0.4, 0.076, 0.619),
+              "base__slide": (0.11, 0.094, 0.669), "base__drawer": (0.225, 0, 0.4),
+              "led": (0.35, 0.2, 0.81), "lightbulb": (-0.4, 0.17, 0.81)},
+        "C": {"base__button": (-0.15, -0.15, 0.575), "base__switch": (-0.4, 0.076, 0.619),
+              "base__slide": (0.075, 0.094, 0.669), "base__drawer": (0.125, 0, 0.4),
+              "led": (-0.15, 0.2, 0.81), "lightbulb": (-0.4, 0.165, 0.81)},
+        "D": {"base__button": (-0.15, -0.15, 0.575), "base__switch": (0.375, 0.076, 0.619),
+              "base__slide": (-0.125, 0.094, 0.669), "base__drawer": (0.225, 0, 0.4),
+              "led": (-0.15, 0.2, 0.81), "lightbulb": (0.375, 0.165, 0.81)},
+    }[scene]  # fmt: skip
+    m = env.mj_model_for(scene)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    for name, origin in desk.items():
+        want = 0.8 * np.asarray(origin)
+        if name.startswith("base__"):
+            got = d.xanchor[m.joint(name).id]
+        else:
+            got = d.geom_xpos[m.geom(name).id]
+        assert np.linalg.norm(got - want) < 0.01, (scene, name, got, want)
+
+
+def test_batched_layout_matches_native(env, start):
+    """The per-env mocap layout in the MJX batch places fixtures exactly as each scene's MjModel."""
+    for sid, scene in enumerate(SCENES):
+        m = env.mj_model_for(scene)
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        for name in ("base__button", "base__switch", "base__slide", "base__drawer"):
+            jid = m.joint(name).id
+            np.testing.assert_allclose(start.data.xanchor[sid, jid], d.xanchor[jid], atol=1e-5)
+
+
+def test_observation_shapes(start):
+    assert start.obs.robot_obs.shape == (B, 15)
+    assert start.obs.scene_obs.shape == (B, 24)
+    assert start.obs.layout.shape == (B, 12)
+    assert start.info.contacts.shape == (B, 3, 7)
+    assert bool(jnp.all(jnp.isfinite(start.obs.robot_obs)))
+
+
+def test_random_actions_keep_the_scene_sane(fns, start):
+    """100 control steps of uniform random actions in a batch mixing A, B, C and D."""
+    _, step = fns
+    keys = jax.random.split(jax.random.PRNGKey(1), 100)
+    state = start
+    for t in range(100):
+        state = step(state, jax.random.uniform(keys[t], (B, 7), minval=-1.0, maxval=1.0))
+    leaves = [x for x in jax.tree.leaves(state) if jnp.issubdtype(x.dtype, jnp.floating)]
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+    pos = np.asarray(state.info.block_pos)
+    assert (pos[..., 2] > 0.25).all(), pos  # on the table, the shelf or in the drawer; not the floor
+    assert (np.abs(pos[..., 0]) < 0.45).all() and (pos[..., 1] > -0.55).all() and (pos[..., 1] < 0.16).all()
+    assert int(state.step[0]) == 100
+
+
+def test_mjx_agrees_with_native_mujoco(env, fns, start):
+    """Replays the MJX controls of a 50-step trajectory (small random motions, blocks at rest) in
+    native MuJoCo for each scene. Tolerance: tcp within 5 mm, arm joints within 0.01 rad and blocks
+    within 2 mm at every step."""
+    _, step = fns
+    keys = jax.random.split(jax.random.PRNGKey(2), 50)
+    states = []
+    state = start
+    for t in range(50):
+        a = 0.5 * jax.random.uniform(keys[t], (B, 7), minval=-1.0, maxval=1.0)
+        state = step(state, a.at[:, 6].set(1.0))
+        states.append(jax.tree.map(np.asarray, state))
+    for sid, scene in enumerate(SCENES):
+        m = env.mj_model_for(scene)
+        d = mujoco.MjData(m)
+        d.qpos[:] = np.asarray(start.data.qpos[sid])
+        d.mocap_pos[:] = np.asarray(start.data.mocap_pos[sid])
+        mujoco.mj_forward(m, d)
+        for st in states:
+            d.ctrl[:] = st.data.ctrl[sid]
+            for _ in range(env.n_substeps):
+                mujoco.mj_step(m, d)
+            mujoco.mj_kinematics(m, d)
+            tcp = d.site_xpos[m.site("tcp").id]
+            assert np.linalg.norm(tcp - st.info.tcp_pos[sid]) < 5e-3, scene
+            np.testing.assert_allclose(d.qpos[:7], st.data.qpos[sid, :7], atol=1e-2)
+            blocks = np.stack([d.xpos[m.body(b).id] for b in ("block_red", "block_blue", "block_pink")])
+            np.testing.assert_allclose(blocks, st.info.block_pos[sid], atol=2e-3)
+
+
+def test_ik_moves_the_tcp_by_the_commanded_delta(fns, start):
+    """Free space: 8 steps of a full-scale command along one axis per env (+x, -y, +z, -x), then 4
+    steps at rest. Once the servo is up to speed (from the third step; the first two lag by 3.7 mm
+    and then catch up by 2.6 mm) every step moves the tcp by 0.02 m within 2 mm, and the final
+    displacement is 8 x 0.02 m within 2 mm."""
+    _, step = fns
+    axis = jnp.array([0, 1, 2, 0])
+    sign = jnp.array([1.0, -1.0, 1.0, -1.0])
+    tcps = [np.asarray(start.info.tcp_pos)]
+    state = start
+    for t in range(12):
+        a = jnp.zeros((B, 7)).at[:, 6].set(1.0)
+        a = a.at[jnp.arange(B), axis].set(sign * (1.0 if t < 8 else 0.0))
+        state = step(state, a)
+        tcps.append(np.asarray(state.info.tcp_pos))
+    tcps = np.stack(tcps)  # [13, B, 3]
+    for b in range(B):
+        along = sign[b] * tcps[:, b, int(axis[b])]
+        per_step = np.diff(along)[2:8]
+        np.testing.assert_allclose(per_step, 0.02, atol=2e-3)
+        assert abs((along[-1] - along[0]) - 0.16) < 2e-3
+        off_axis = np.delete(tcps[-1, b] - tcps[0, b], int(axis[b]))
+        assert np.abs(off_axis).max() < 2e-3
+
+
+def test_two_presses_toggle_the_led(fns, start):
+    _, step = fns
+    cap = start.obs.layout[:, 6:9]  # button cap centre
+    above = cap + jnp.array([0.0, 0.0, 0.08])
+    pressed = cap + jnp.array([0.0, 0.0, 0.012 + 0.0115 - 0.018])  # pads 1.8 cm below the cap's top
+    yaw = start.target_euler[:, 2]
+
+    def policy(state, t):
+        down = ((t >= 30) & (t < 50)) | ((t >= 70) & (t < 90))
+        goal = jnp.where(down, pressed, above)
+        return jax.vmap(scripted.servo_action, in_axes=(0, 0, 0, None))(state, goal, yaw, -1.0)
+
+    states = run(step, start, policy, 110)
+    led = np.array([np.asarray(s.info.led) for s in states])  # [T, B]
+    button = np.array([np.asarray(s.info.button) for s in states])
+    assert (led[:29] == 0).all()
+    assert (button.max(axis=0) > BUTTON_MIDDLE).all()
+    np.testing.assert_array_equal(led[65], 1)
+    np.testing.assert_array_equal(led[-1], 0)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 2: with the current contact parameters blocks slip out of the grasp during the lift "
+    "in some scenes (measured rises 0.08, -0.001, 0.086, 0.062 m for A, B, C, D); tuning is open",
+)
+def test_squeezed_block_is_lifted_and_held(fns, start):
+    """In every scene: grasp the red block across its short side, lift it 10 cm, hold it 2 s."""
+    _, step = fns
+    block0 = start.info.block_pos[:, 0]
+    yaw = jax.vmap(scripted.grasp_yaw)(start.info.block_euler[:, 0, 2], start.target_euler[:, 2])
+
+    def policy(state, t):
+        goal = jnp.where(t < 40, block0 + jnp.array([0.0, 0.0, 0.1]), block0)
+        goal = jnp.where(t >= 85, block0 + jnp.array([0.0, 0.0, 0.1]), goal)
+        grip = jnp.where(t >= 70, -1.0, 1.0)
+        return jax.vmap(scripted.servo_action, in_axes=(0, 0, 0, None))(state, goal, yaw, grip)
+
+    states = run(step, start, policy, 115 + 60)
+    lifted = states[114]
+    end = states[-1]
+    rise = np.asarray(end.info.block_pos[:, 0, 2] - block0[:, 2])
+    assert (rise > 0.095).all(), rise
+    assert (np.asarray(lifted.info.block_pos[:, 0, 2] - block0[:, 2]) > 0.095).all()
+    contacts = np.asarray(end.info.contacts[:, 0])  # red block
+    assert contacts[:, 0].all()  # the robot holds it
+    assert not contacts[:, 1:].any()  # nothing else touches it
+    # it did not slip during the hold: the block stays put relative to the tcp
+    rel = np.stack([np.asarray(s.info.block_pos[:, 0] - s.info.tcp_pos) for s in states[115:]])
+    assert np.abs(rel - rel[0]).max() < 5e-3

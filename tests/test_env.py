@@ -12,7 +12,7 @@ import pytest
 
 from rftf_jax.envs import SCENES, layout, make_env, scripted
 from rftf_jax.envs.playtable import BUTTON_MIDDLE
-from rftf_jax.tasks import symbolic
+from rftf_jax.tasks import symbolic, symbolic_state
 
 B = 4
 SCENE_IDS = jnp.arange(B) % 4
@@ -114,6 +114,17 @@ def test_observation_shapes(start):
     assert start.obs.layout.shape == (B, 12)
     assert start.info.contacts.shape == (B, 3, 7)
     assert bool(jnp.all(jnp.isfinite(start.obs.robot_obs)))
+
+
+def test_settled_reset_reads_back_as_its_symbolic_state(fns, start):
+    """After the blocks settle, the physical state reads back as the symbolic state it was made from."""
+    _, step = fns
+    state = start
+    hold = jnp.zeros((B, 7)).at[:, 6].set(1.0)
+    for _ in range(5):
+        state = step(state, hold)
+    codes = np.asarray(jax.vmap(symbolic_state)(state.info))
+    np.testing.assert_array_equal(codes, np.tile(INIT, (B, 1)))
 
 
 def test_random_actions_keep_the_scene_sane(fns, start):

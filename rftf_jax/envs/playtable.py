@@ -71,6 +71,8 @@ BUTTON_RELEASE = 0.005
 SWITCH_MIDDLE = 0.055
 SLIDER_MIDDLE = 0.175
 DRAWER_MIDDLE = 0.1375
+# The shelf board's centre relative to the slider mount (scenes/playtable.xml).
+SHELF_OFFSET_X = 0.005
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +119,8 @@ class SceneInfo:
         drawer bottom, red, blue, pink block).
       tcp_pos: [3] tool centre point (world).
       gripper_width: [] finger opening (m), 0..0.08.
+      shelf_center_x: [] world x of the cabinet's middle; blocks on the shelf left of it are in
+        "slider_left", right of it in "slider_right".
     """
 
     slider: jax.Array
@@ -133,6 +137,7 @@ class SceneInfo:
     contacts: jax.Array
     tcp_pos: jax.Array
     gripper_width: jax.Array
+    shelf_center_x: jax.Array
 
 
 @struct.dataclass
@@ -542,6 +547,7 @@ class PlaytableEnv:
             contacts=contacts,
             tcp_pos=d.site_xpos[self._tcp_site],
             gripper_width=d.qpos[self._finger_qadr].sum(),
+            shelf_center_x=d.mocap_pos[self._mount_mocap[2], 0] + SHELF_OFFSET_X,
         )
 
     def _obs(self, d: mjx.Data, info: SceneInfo, last_gripper: jax.Array) -> Observation:

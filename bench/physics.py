@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx, rollout
 
-from rftf_jax.envs import make_env, warp_available
+from rftf_jax.envs import EnvConfig, make_env, warp_available
 
 
 def mjx_rollout_fn(env, steps: int):
@@ -50,8 +50,8 @@ def initial_states(env, batch: int, seed: int):
     return ids, state.data.replace(ctrl=ctrl)
 
 
-def bench_mjx(impl: str, batch: int, steps: int, reps: int, seed: int) -> dict:
-    env = make_env("ABCD", impl=impl)
+def bench_mjx(impl: str, batch: int, steps: int, reps: int, seed: int, caps: bool = True) -> dict:
+    env = make_env("ABCD", impl=impl, config=EnvConfig(contact_caps=caps))
     ids, data = initial_states(env, batch, seed)
     run = mjx_rollout_fn(env, steps)
     t0 = time.perf_counter()
@@ -66,7 +66,7 @@ def bench_mjx(impl: str, batch: int, steps: int, reps: int, seed: int) -> dict:
     finite = bool(jnp.all(jnp.isfinite(out.qpos)))
     best = min(times)
     return {
-        "what": f"mjx-{impl}",
+        "what": f"mjx-{impl}" + ("" if caps else "-nocaps"),
         "batch": batch,
         "steps": steps,
         "compile_and_first_call_s": round(compile_s, 2),
@@ -115,6 +115,7 @@ def main() -> None:
     p.add_argument("--impl", nargs="+", default=None, help="MJX implementations (default: all available)")
     p.add_argument("--threads", type=int, default=os.cpu_count(), help="native MuJoCo threads")
     p.add_argument("--no-native", action="store_true")
+    p.add_argument("--compare-caps", action="store_true", help="also time the JAX impl without contact caps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -124,6 +125,9 @@ def main() -> None:
         for impl in impls:
             rows.append(bench_mjx(impl, batch, args.steps, args.reps, args.seed))
             print(json.dumps(rows[-1]), flush=True)
+            if impl == "jax" and args.compare_caps:
+                rows.append(bench_mjx(impl, batch, args.steps, args.reps, args.seed, caps=False))
+                print(json.dumps(rows[-1]), flush=True)
         if not args.no_native:
             rows.append(bench_native(batch, args.steps, args.reps, args.seed, args.threads))
             print(json.dumps(rows[-1]), flush=True)

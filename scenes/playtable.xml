@@ -24,6 +24,14 @@
     <flag eulerdamp="disable"/>
   </option>
   <size memory="4M"/>
+  <!-- MJX (JAX implementation) allocates solver rows for every potential contact of every pair, active
+       or not: 26 box-box pairs x 4 points alone would be 104 contacts. These caps keep only the 16
+       nearest box-box pairs and the 48 deepest contacts, more than a scene has at once (3 resting
+       blocks x 4, a grasp 8, a stack 4, pads on a handle or the table 8). MuJoCo Warp ignores them. -->
+  <custom>
+    <numeric name="max_geom_pairs" data="16"/>
+    <numeric name="max_contact_points" data="48"/>
+  </custom>
   <visual>
     <global offwidth="640" offheight="480"/>
   </visual>

@@ -27,9 +27,14 @@ def warp_available() -> bool:
 def default_impl() -> str:
     """The MJX implementation to use here, chosen by measurement (docs/benchmarks.md): on a CPU,
     Warp when installed (4 envs: 169 ms vs 875 ms a control step, and a 5x faster compile); on a GPU,
-    the JAX implementation."""
+    the JAX implementation. The environment variable RFTF_MJX_IMPL ("jax" or "warp") overrides."""
+    import os
+
     import jax
 
+    forced = os.environ.get("RFTF_MJX_IMPL")
+    if forced:
+        return forced
     if jax.default_backend() == "cpu" and warp_available():
         return "warp"
     return "jax"

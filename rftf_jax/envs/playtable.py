@@ -89,6 +89,8 @@ class EnvConfig:
       max_lead: the target position stays within this distance (m) of the tcp, so that a blocked arm
         does not wind up an ever larger target (CALVIN accumulates the target without bound).
       workspace_lo, workspace_hi: box (world m) the target position is clipped to.
+      contact_caps: keep the XML's max_geom_pairs / max_contact_points (MJX JAX implementation only);
+        False removes them, for benchmarks that measure what they save.
     """
 
     control_hz: float = 30.0
@@ -100,6 +102,7 @@ class EnvConfig:
     max_lead: float = 0.06
     workspace_lo: tuple[float, float, float] = (-0.5, -0.6, 0.26)
     workspace_hi: tuple[float, float, float] = (0.5, 0.25, 0.85)
+    contact_caps: bool = True
 
 
 @struct.dataclass
@@ -225,6 +228,8 @@ class PlaytableEnv:
         self.action_size = 7 if self.config.action_mode == "cartesian" else 8
 
         m = load_mj_model()
+        if not self.config.contact_caps:
+            m.numeric_data[:] = -1
         self._mj_model = m
         ctrl_dt = 1.0 / self.config.control_hz
         n_sub = ctrl_dt / m.opt.timestep

@@ -90,6 +90,14 @@
            solref="0.01 1" solimp="0.95 0.99 0.001"/>
   </equality>
 
+  <tendon>
+    <!-- the mean finger travel: the gripper servo pulls both fingers equally -->
+    <fixed name="finger_split">
+      <joint joint="panda_finger_joint1" coef="0.5"/>
+      <joint joint="panda_finger_joint2" coef="0.5"/>
+    </fixed>
+  </tendon>
+
   <actuator>
     <position name="act_joint1" class="panda_big" joint="panda_joint1" kp="6000" kv="150" ctrlrange="-2.8973 2.8973"/>
     <position name="act_joint2" class="panda_big" joint="panda_joint2" kp="6000" kv="150" ctrlrange="-1.7628 1.7628"/>
@@ -99,7 +107,7 @@
     <position name="act_joint6" class="panda_small" joint="panda_joint6" kp="2000" kv="30" ctrlrange="-0.0175 3.7525"/>
     <position name="act_joint7" class="panda_small" joint="panda_joint7" kp="2000" kv="30" ctrlrange="-2.8973 2.8973"/>
     <!-- target finger travel 0 (closed) .. 0.04 m (open); the force limit bounds the grip force -->
-    <position name="act_gripper" joint="panda_finger_joint1" kp="800" kv="20" ctrlrange="0 0.04"
-              forcerange="-40 40" forcelimited="true"/>
+    <position name="act_gripper" tendon="finger_split" kp="1600" kv="640" ctrlrange="0 0.04"
+              forcerange="-80 80" forcelimited="true"/>
   </actuator>
 </mujoco>

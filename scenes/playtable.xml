@@ -44,6 +44,12 @@
     <default class="fixture">
       <geom type="box" group="2" rgba="0.8 0.8 0.8 1"/>
     </default>
+    <!-- finger pad on block: stiff (solref at the 2-timestep floor), high impedance, and a 5 mm margin so that
+         a pad's contacts stay in the solver through the jolt of a lift (without it one pad's contacts drop out
+         for a substep and the other pad flings the block out) -->
+    <default class="pad_grip">
+      <pair friction="2 2 0.01 0.0001 0.0001" solref="0.011 1" solimp="0.95 0.995 0.001" margin="0.005"/>
+    </default>
     <default class="block">
       <geom type="box" group="3" mass="0.08"/>
     </default>
@@ -145,14 +151,14 @@
 
   <!-- pair friction: sliding, torsional, rolling x2 -->
   <contact>
-    <pair name="lpad_red" geom1="left_pad" geom2="red_block" friction="1.2 1.2 0.01 0.0001 0.0001"/>
-    <pair name="rpad_red" geom1="right_pad" geom2="red_block" friction="1.2 1.2 0.01 0.0001 0.0001"/>
+    <pair name="lpad_red" geom1="left_pad" geom2="red_block" class="pad_grip"/>
+    <pair name="rpad_red" geom1="right_pad" geom2="red_block" class="pad_grip"/>
     <pair name="hand_red" geom1="hand_capsule" geom2="red_block" friction="0.7 0.7 0.005 0.0001 0.0001"/>
-    <pair name="lpad_blue" geom1="left_pad" geom2="blue_block" friction="1.2 1.2 0.01 0.0001 0.0001"/>
-    <pair name="rpad_blue" geom1="right_pad" geom2="blue_block" friction="1.2 1.2 0.01 0.0001 0.0001"/>
+    <pair name="lpad_blue" geom1="left_pad" geom2="blue_block" class="pad_grip"/>
+    <pair name="rpad_blue" geom1="right_pad" geom2="blue_block" class="pad_grip"/>
     <pair name="hand_blue" geom1="hand_capsule" geom2="blue_block" friction="0.7 0.7 0.005 0.0001 0.0001"/>
-    <pair name="lpad_pink" geom1="left_pad" geom2="pink_block" friction="1.2 1.2 0.01 0.0001 0.0001"/>
-    <pair name="rpad_pink" geom1="right_pad" geom2="pink_block" friction="1.2 1.2 0.01 0.0001 0.0001"/>
+    <pair name="lpad_pink" geom1="left_pad" geom2="pink_block" class="pad_grip"/>
+    <pair name="rpad_pink" geom1="right_pad" geom2="pink_block" class="pad_grip"/>
     <pair name="hand_pink" geom1="hand_capsule" geom2="pink_block" friction="0.7 0.7 0.005 0.0001 0.0001"/>
 
     <pair name="table_red" geom1="table_top" geom2="red_block" friction="0.7 0.7 0.005 0.0001 0.0001"/>

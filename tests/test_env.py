@@ -218,20 +218,16 @@ def test_two_presses_toggle_the_led(fns, start):
     np.testing.assert_array_equal(led[-1], 0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 2: with the current contact parameters blocks slip out of the grasp during the lift "
-    "in some scenes (measured rises 0.08, -0.001, 0.086, 0.062 m for A, B, C, D); tuning is open",
-)
 def test_squeezed_block_is_lifted_and_held(fns, start):
-    """In every scene: grasp the red block across its short side, lift it 10 cm, hold it 2 s."""
+    """In every scene: grasp the red block across its short side, lift it by more than 10 cm (the tcp
+    goes up 12 cm; the block settles 5-9 mm in the pads as it leaves the table), hold it 2 s."""
     _, step = fns
     block0 = start.info.block_pos[:, 0]
     yaw = jax.vmap(scripted.grasp_yaw)(start.info.block_euler[:, 0, 2], start.target_euler[:, 2])
 
     def policy(state, t):
         goal = jnp.where(t < 40, block0 + jnp.array([0.0, 0.0, 0.1]), block0)
-        goal = jnp.where(t >= 85, block0 + jnp.array([0.0, 0.0, 0.1]), goal)
+        goal = jnp.where(t >= 85, block0 + jnp.array([0.0, 0.0, 0.12]), goal)
         grip = jnp.where(t >= 70, -1.0, 1.0)
         return jax.vmap(scripted.servo_action, in_axes=(0, 0, 0, None))(state, goal, yaw, grip)
 
@@ -239,8 +235,8 @@ def test_squeezed_block_is_lifted_and_held(fns, start):
     lifted = states[114]
     end = states[-1]
     rise = np.asarray(end.info.block_pos[:, 0, 2] - block0[:, 2])
-    assert (rise > 0.095).all(), rise
-    assert (np.asarray(lifted.info.block_pos[:, 0, 2] - block0[:, 2]) > 0.095).all()
+    assert (rise > 0.1).all(), rise
+    assert (np.asarray(lifted.info.block_pos[:, 0, 2] - block0[:, 2]) > 0.1).all()
     contacts = np.asarray(end.info.contacts[:, 0])  # red block
     assert contacts[:, 0].all()  # the robot holds it
     assert not contacts[:, 1:].any()  # nothing else touches it

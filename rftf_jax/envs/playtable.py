@@ -91,6 +91,8 @@ class EnvConfig:
       workspace_lo, workspace_hi: box (world m) the target position is clipped to.
       contact_caps: keep the XML's max_geom_pairs / max_contact_points (MJX JAX implementation only);
         False removes them, for benchmarks that measure what they save.
+      warp_max_envs: the largest batch one vmapped Warp call may hold (Warp sizes its contact buffer
+        for the whole batch: 32 contacts an env); larger batches silently lose contacts.
     """
 
     control_hz: float = 30.0
@@ -103,6 +105,7 @@ class EnvConfig:
     workspace_lo: tuple[float, float, float] = (-0.5, -0.6, 0.26)
     workspace_hi: tuple[float, float, float] = (0.5, 0.25, 0.85)
     contact_caps: bool = True
+    warp_max_envs: int = 64
 
 
 @struct.dataclass
@@ -285,9 +288,12 @@ class PlaytableEnv:
         self._subset_ids = jnp.asarray([layouts.SCENES.index(s) for s in self.scenes], jnp.int32)
 
         self._mjx_model = mjx.put_model(m, impl=impl)
-        # Warp preallocates contact and constraint rows per env; the explicit pairs bound how many
-        # contacts can be active (box-box pairs give up to 8), and each pyramidal contact takes 4 rows.
-        sizes = {"naconmax": 96, "njmax": 400} if impl == "warp" else {}
+        # Warp preallocates contacts for the whole vmapped batch (naconmax counts across all envs: at
+        # 96 a batch of 12 envs dropped contacts and blocks fell through the table) and constraint
+        # rows per env (each pyramidal contact takes 4 rows).
+        sizes = {}
+        if impl == "warp":
+            sizes = {"naconmax": 32 * self.config.warp_max_envs, "njmax": 400}
         self._data0 = mjx.make_data(m, impl=impl, **sizes)
         self._qpos0 = jnp.asarray(m.qpos0, jnp.float32)
 

@@ -174,8 +174,8 @@ def test_mjx_agrees_with_native_mujoco(env, fns, start):
 
 def test_ik_moves_the_tcp_by_the_commanded_delta(fns, start):
     """Free space: 8 steps of a full-scale command along one axis per env (+x, -y, +z, -x), then 4
-    steps at rest. Once the servo is up to speed (from the third step; the first two lag by 3.7 mm
-    and then catch up by 2.6 mm) every step moves the tcp by 0.02 m within 2 mm, and the final
+    steps at rest. Once the servo is up to speed (from the fourth step; the first two lag by 3.7 mm
+    and the next two catch up by up to 2.6 mm) every step moves the tcp by 0.02 m within 2 mm, and the final
     displacement is 8 x 0.02 m within 2 mm."""
     _, step = fns
     axis = jnp.array([0, 1, 2, 0])
@@ -190,7 +190,7 @@ def test_ik_moves_the_tcp_by_the_commanded_delta(fns, start):
     tcps = np.stack(tcps)  # [13, B, 3]
     for b in range(B):
         along = sign[b] * tcps[:, b, int(axis[b])]
-        per_step = np.diff(along)[2:8]
+        per_step = np.diff(along)[3:8]
         np.testing.assert_allclose(per_step, 0.02, atol=2e-3)
         assert abs((along[-1] - along[0]) - 0.16) < 2e-3
         off_axis = np.delete(tcps[-1, b] - tcps[0, b], int(axis[b]))

@@ -271,14 +271,17 @@ class PlaytableEnv:
         mocap = np.tile(m.body_pos[m.body_mocapid >= 0][None], (4, 1, 1))
         mocap_order = np.argsort(m.body_mocapid[m.body_mocapid >= 0])
         mocap = mocap[:, mocap_order]
+        body_pos = np.tile(m.body_pos[None], (4, 1, 1))
         geom_size = np.tile(m.geom_size[None], (4, 1, 1))
         geom_rbound = np.tile(m.geom_rbound[None], (4, 1))
         for s, lay in enumerate(all_layouts):
             mocap[s, self._mount_mocap] = lay.mounts
+            body_pos[s, mount_bodies] = lay.mounts
             geom_size[s, self._block_geom] = lay.block_half_sizes
             geom_rbound[s, self._block_geom] = np.linalg.norm(lay.block_half_sizes, axis=-1)
         self._layouts = all_layouts
         self._scene_mocap = jnp.asarray(mocap, dtype=jnp.float32)
+        self._scene_body_pos = jnp.asarray(body_pos, dtype=jnp.float32)
         self._scene_geom_size = jnp.asarray(geom_size, dtype=jnp.float32)
         self._scene_geom_rbound = jnp.asarray(geom_rbound, dtype=jnp.float32)
         self._scene_regions = jnp.asarray(np.stack([lay.regions for lay in all_layouts]), jnp.float32)
@@ -350,8 +353,16 @@ class PlaytableEnv:
         return jax.random.choice(key, self._subset_ids)
 
     def model_for_scene(self, scene_id: jax.Array) -> mjx.Model:
-        """The mjx.Model with scene `scene_id`'s block sizes (traceable: scene_id may be traced)."""
+        """The mjx.Model with scene `scene_id`'s block sizes and mount positions (traceable: scene_id
+        may be traced).
+
+        The mounts' `body_pos` is swapped in as well as their `mocap_pos`: MJX's JAX implementation
+        places a mocap body at `mocap_pos` but computes its child bodies from the model's `body_pos`
+        (mjx/_src/smooth.py, kinematics), so without this the fixtures of every scene sat at scene A's
+        places there. Warp follows `mocap_pos` alone.
+        """
         return self._mjx_model.replace(
+            body_pos=self._scene_body_pos[scene_id],
             geom_size=self._scene_geom_size[scene_id],
             geom_rbound=self._scene_geom_rbound[scene_id],
         )

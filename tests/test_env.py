@@ -243,3 +243,36 @@ def test_squeezed_block_is_lifted_and_held(fns, start):
     # it did not slip during the hold: the block stays put relative to the tcp
     rel = np.stack([np.asarray(s.info.block_pos[:, 0] - s.info.tcp_pos) for s in states[115:]])
     assert np.abs(rel - rel[0]).max() < 5e-3
+
+
+def test_lightbulb_follows_the_switch(fns, start, env):
+    """Level-triggered: on while base__switch is past the middle of its travel, off below."""
+    _, step = fns
+    adr = env.mj_model.jnt_qposadr[env.mj_model.joint("base__switch").id]
+    hold = jnp.zeros((B, 7)).at[:, 6].set(1.0)
+    up = start.replace(data=start.data.replace(qpos=start.data.qpos.at[:, adr].set(0.09)))
+    on = step(up, hold)
+    np.testing.assert_array_equal(np.asarray(on.info.lightbulb), 1)
+    down = on.replace(data=on.data.replace(qpos=on.data.qpos.at[:, adr].set(0.01)))
+    off = step(down, hold)
+    np.testing.assert_array_equal(np.asarray(off.info.lightbulb), 0)
+
+
+def test_joint_space_actions():
+    """action_mode="joint": 8-D actions; +1 on joint 1 moves it by 0.05 rad a step (after the servo
+    catches up) while the other joints hold."""
+    from rftf_jax.envs import EnvConfig
+
+    jenv = make_env("D", config=EnvConfig(action_mode="joint"))
+    assert jenv.action_size == 8
+    state = jax.jit(jenv.reset)(jax.random.PRNGKey(0), 3)
+    step = jax.jit(jenv.step)
+    q0 = np.asarray(state.data.qpos[:7])
+    a = jnp.zeros(8).at[0].set(1.0).at[7].set(1.0)
+    for _ in range(4):
+        state = step(state, a)
+    for _ in range(6):
+        state = step(state, jnp.zeros(8).at[7].set(1.0))
+    dq = np.asarray(state.data.qpos[:7]) - q0
+    assert abs(dq[0] - 0.2) < 0.01, dq
+    assert np.abs(dq[1:]).max() < 0.01, dq

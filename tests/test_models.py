@@ -1,0 +1,261 @@
+"""rftf_jax.models: shapes, parameter groups, value init from the policy, freezing, log-probs."""
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from rftf_jax import distributions as dist
+from rftf_jax import models
+from rftf_jax.tasks.instructions import embedding_table
+
+CFG = models.ModelConfig.tiny(history=2)
+B = 4
+
+
+def _random_input(key, cfg=CFG, batch=B) -> models.PolicyInput:
+    k_i, k_r, k_s, k_l = jax.random.split(key, 4)
+    table = embedding_table()
+    rows = np.asarray(jax.random.randint(k_i, (batch,), 0, table.shape[0]))
+    h = cfg.history
+    return models.PolicyInput(
+        instruction=jnp.asarray(table[rows]),
+        robot_obs=jax.random.uniform(k_r, (batch, h, 15), minval=-1.0, maxval=1.0),
+        scene_obs=jax.random.uniform(k_s, (batch, h, 24), minval=-1.0, maxval=1.0),
+        layout=jax.random.uniform(k_l, (batch, h, 12), minval=-1.0, maxval=1.0),
+    )
+
+
+policy_apply = jax.jit(functools.partial(models.policy_apply, cfg=CFG))
+value_apply = jax.jit(functools.partial(models.value_apply, cfg=CFG))
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return models.init_policy(jax.random.PRNGKey(0), CFG)
+
+
+@pytest.fixture(scope="module")
+def value(policy):
+    return models.init_value_from_policy(jax.random.PRNGKey(1), policy, CFG)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return _random_input(jax.random.PRNGKey(2))
+
+
+def test_shapes_and_ranges(policy, value, batch):
+    mean, log_std, logit = policy_apply(policy, batch)
+    assert mean.shape == (B, 6) and log_std.shape == (B, 6) and logit.shape == (B,)
+    assert np.all(np.abs(mean) <= 1.0)
+    assert np.all((log_std >= CFG.log_std_min) & (log_std <= CFG.log_std_max))
+    np.testing.assert_allclose(log_std, CFG.log_std_init, atol=0.05)  # small last layer at init
+    v = value_apply(value, batch)
+    assert v.shape == (B,)
+    for x in (mean, log_std, logit, v):
+        assert np.all(np.isfinite(x))
+    # Different inputs give different outputs (the encoders are wired in).
+    assert np.ptp(np.asarray(v)) > 0
+
+
+def test_parameter_groups(policy, value):
+    assert set(policy) == {"encoders", "backbone", "action"}
+    assert set(policy["action"]) == {"tokens", "head"}
+    assert set(value) == {"encoders", "backbone", "value"}
+    assert set(value["value"]) == {"tokens", "head"}
+    assert policy["action"]["tokens"].shape == (CFG.num_action_tokens, CFG.width)
+    assert value["value"]["tokens"].shape == (CFG.num_value_tokens, CFG.width)
+
+
+def test_value_from_policy_copies_encoders_and_backbone(policy, value, batch):
+    for group in ("encoders", "backbone"):
+        chex_equal = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), policy[group], value[group])
+        assert all(jax.tree.leaves(chex_equal))
+        assert jax.tree.structure(policy[group]) == jax.tree.structure(value[group])
+    # Copies, not aliases: distinct buffers (donating one must not invalidate the other).
+    a = jax.tree.leaves(policy["encoders"])[0]
+    b = jax.tree.leaves(value["encoders"])[0]
+    assert a.unsafe_buffer_pointer() != b.unsafe_buffer_pointer()
+    # The value group is fresh: another key gives another head, the same trunk.
+    other = models.init_value_from_policy(jax.random.PRNGKey(7), policy, CFG)
+    assert not np.array_equal(
+        other["value"]["head"]["out"]["kernel"], value["value"]["head"]["out"]["kernel"]
+    )
+    assert not np.array_equal(other["value"]["tokens"], value["value"]["tokens"])
+    assert np.ptp(np.asarray(value_apply(value, batch) - value_apply(other, batch))) > 0
+    # The context features are exactly the policy's: with the action group put back, the value
+    # model's trunk gives the policy's outputs bit for bit.
+    out_p = policy_apply(policy, batch)
+    out_v = policy_apply({**value, "action": policy["action"]}, batch)
+    for x, y in zip(out_p, out_v, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_trainable_mask_selects_only_action(policy):
+    mask = models.trainable_mask(policy)
+    assert jax.tree.structure(mask) == jax.tree.structure(policy)
+    assert all(jax.tree.leaves(mask["action"]))
+    assert not any(jax.tree.leaves(mask["encoders"])) and not any(jax.tree.leaves(mask["backbone"]))
+    n_true = sum(jax.tree.leaves(mask))
+    assert n_true == len(jax.tree.leaves(policy["action"]))
+    both = models.trainable_mask(policy, ("action", "backbone"))
+    assert all(jax.tree.leaves(both["backbone"])) and not any(jax.tree.leaves(both["encoders"]))
+    with pytest.raises(ValueError, match="unknown parameter groups"):
+        models.trainable_mask(policy, ("actions",))
+
+
+def _bc_loss(params, x, actions):
+    mean, log_std, logit = models.policy_apply(params, x, CFG)
+    return -jnp.mean(dist.action_log_prob(mean, log_std, logit, actions))
+
+
+def test_masked_update_leaves_frozen_params_unchanged(policy, batch):
+    actions = jnp.concatenate(
+        [jax.random.uniform(jax.random.PRNGKey(3), (B, 6), minval=-0.5, maxval=0.5), jnp.ones((B, 1))], -1
+    )
+    grads = jax.jit(jax.grad(_bc_loss))(policy, batch, actions)
+    # The gradient reaches every group (so freezing is the optimiser's doing, not a dead graph).
+    for group in ("encoders", "backbone", "action"):
+        assert sum(float(jnp.sum(jnp.abs(g))) for g in jax.tree.leaves(grads[group])) > 0
+
+    mask = models.trainable_mask(policy)
+    inverse = jax.tree.map(lambda t: not t, mask)
+    recipes = {
+        "freeze_optimizer": models.freeze_optimizer(optax.adam(1e-2), policy),
+        "masked+zero": optax.chain(
+            optax.masked(optax.adam(1e-2), mask), optax.masked(optax.set_to_zero(), inverse)
+        ),
+        "masked alone": optax.masked(optax.adam(1e-2), mask),
+    }
+    # One compiled function for the three recipes (compiling is the slow part on CPU).
+    step = jax.jit(
+        lambda p, g: {n: optax.apply_updates(p, tx.update(g, tx.init(p), p)[0]) for n, tx in recipes.items()}
+    )
+    results = step(policy, grads)
+    for name, new in results.items():
+        changed = {
+            g: any(
+                not np.array_equal(a, b)
+                for a, b in zip(jax.tree.leaves(policy[g]), jax.tree.leaves(new[g]), strict=True)
+            )
+            for g in ("encoders", "backbone", "action")
+        }
+        assert changed["action"], name
+        if name == "masked alone":
+            # The pitfall documented in models.py: optax.masked passes raw gradients through.
+            assert changed["encoders"] and changed["backbone"]
+        else:
+            assert not changed["encoders"] and not changed["backbone"], name
+
+
+def _log_phi_diff(a: float, b: float) -> float:
+    """log(Phi(b) - Phi(a)) for a < b in float64 via math.erf/erfc, evaluated in the lower tail."""
+    if a + b > 0:  # Phi(b) - Phi(a) = Phi(-a) - Phi(-b)
+        a, b = -b, -a
+    phi = lambda z: 0.5 * math.erfc(-z / math.sqrt(2.0)) if z > -math.inf else 0.0
+    return math.log(phi(b) - phi(a))
+
+
+def _numpy_log_prob(mean, log_std, logit, action, n=dist.NUM_BINS) -> float:
+    """Direct float64 computation of the 7-d action log-probability, bin mass
+    Phi((e_hi - mu) / s) - Phi((e_lo - mu) / s), the outer bins absorbing the tails."""
+    edges = np.linspace(-1.0, 1.0, n + 1)
+    total = 0.0
+    for d in range(6):
+        mu, s = float(mean[d]), math.exp(float(log_std[d]))
+        k = int(np.clip(np.floor((action[d] + 1.0) / 2.0 * n), 0, n - 1))
+        hi = math.inf if k == n - 1 else (edges[k + 1] - mu) / s
+        lo = -math.inf if k == 0 else (edges[k] - mu) / s
+        total += _log_phi_diff(lo, hi)
+    p_open = 1.0 / (1.0 + math.exp(-float(logit)))
+    return total + math.log(p_open if action[6] > 0 else 1.0 - p_open)
+
+
+action_log_prob = jax.jit(dist.action_log_prob)
+
+
+def test_log_prob_matches_numpy(policy, batch):
+    # Spread the head's outputs (a fresh head gives mean ~ 0, log_std ~ init) to test more of the range.
+    head = policy["action"]["head"]
+    out = head["out"]
+    key = jax.random.PRNGKey(4)
+    spread = {
+        **policy,
+        "action": {
+            **policy["action"],
+            "head": {**head, "out": {**out, "kernel": 0.5 * jax.random.normal(key, out["kernel"].shape)}},
+        },
+    }
+    mean, log_std, logit = (np.asarray(a) for a in policy_apply(spread, batch))
+    assert np.ptp(mean) > 0.1 and np.ptp(log_std) > 0.1
+    # Actions within 4 std of the mean (beyond +-1 they fall in the tail bins), plus the model's samples.
+    u = np.asarray(jax.random.uniform(jax.random.PRNGKey(5), (B, 6), minval=-4.0, maxval=4.0))
+    arm = np.clip(mean + np.exp(log_std) * u, -1.1, 1.1)
+    grip = np.where(np.arange(B) % 2 == 0, 1.0, -1.0)[:, None]
+    near = np.concatenate([arm, grip], -1).astype(np.float32)
+    sampled = np.asarray(jax.jit(dist.sample_action)(jax.random.PRNGKey(6), mean, log_std, logit))
+    actions = np.concatenate([near, sampled])
+    bins = np.asarray(dist.bin_index(actions[:, :6]))
+    assert np.any(bins == 0) or np.any(bins == dist.NUM_BINS - 1)  # a tail bin is exercised
+    m2, s2, l2 = (np.concatenate([a, a]) for a in (mean, log_std, logit))
+    got = np.asarray(action_log_prob(m2, s2, l2, actions))
+    want = [_numpy_log_prob(m2[i], s2[i], l2[i], actions[i]) for i in range(2 * B)]
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=2e-3)
+
+
+def test_angles_wrap(policy, batch):
+    """A roll of +pi - eps and -pi + eps (the same orientation) give (nearly) the same outputs."""
+    eps = 1e-4
+    r = np.asarray(batch.robot_obs).copy()
+    s = np.asarray(batch.scene_obs).copy()
+    r_a, r_b, s_a, s_b = r.copy(), r.copy(), s.copy(), s.copy()
+    r_a[..., 3], r_b[..., 3] = np.pi - eps, -np.pi + eps
+    for k in range(3):
+        s_a[..., 6 + 6 * k + 3], s_b[..., 6 + 6 * k + 3] = np.pi - eps, -np.pi + eps
+    xa = batch.replace(robot_obs=jnp.asarray(r_a), scene_obs=jnp.asarray(s_a))
+    xb = batch.replace(robot_obs=jnp.asarray(r_b), scene_obs=jnp.asarray(s_b))
+    for a, b in zip(policy_apply(policy, xa), policy_apply(policy, xb), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-3)
+    # Whereas a real change of angle does change the output.
+    xc = batch.replace(robot_obs=jnp.asarray(r_a).at[..., 3].set(0.0))
+    assert not np.allclose(policy_apply(policy, xa)[0], policy_apply(policy, xc)[0], atol=1e-6)
+
+
+def test_jit_compiles_once(policy, batch):
+    traces = []
+
+    def fn(params, x):
+        traces.append(1)
+        return models.policy_apply(params, x, CFG)
+
+    jitted = jax.jit(fn)
+    first = jitted(policy, batch)
+    second = jitted(policy, _random_input(jax.random.PRNGKey(9)))
+    assert len(traces) == 1
+    assert not np.array_equal(first[0], second[0])
+
+
+def test_single_frame_and_config_checks(policy):
+    cfg = models.ModelConfig.tiny()  # history 1
+    params = jax.eval_shape(
+        lambda k: models.init_policy(k, cfg), jax.random.PRNGKey(0)
+    )  # shapes only, no compile
+    x = models.PolicyInput.single_frame(
+        jnp.zeros((2, 384)), jnp.zeros((2, 15)), jnp.zeros((2, 24)), jnp.zeros((2, 12))
+    )
+    assert x.history == 1
+    mean, _, _ = jax.eval_shape(functools.partial(models.policy_apply, cfg=cfg), params, x)
+    assert mean.shape == (2, 6)
+    with pytest.raises(ValueError, match="do not match ModelConfig"):
+        jax.eval_shape(
+            functools.partial(models.policy_apply, cfg=models.ModelConfig.tiny(width=64)), params, x
+        )
+    with pytest.raises(ValueError, match="frames of history"):
+        jax.eval_shape(functools.partial(models.policy_apply, cfg=CFG), policy, x)
+    with pytest.raises(ValueError, match="multiple of num_heads"):
+        models.ModelConfig(width=30, num_heads=4)

@@ -88,36 +88,47 @@ def test_lift_from_table(color):
     assert done(base_info(), lifted(color, 0.04)) == set()  # not high enough
 
 
-def test_lift_from_slider_and_drawer():
+@pytest.mark.parametrize("color", list(BLOCK))
+def test_lift_from_slider_and_drawer(color):
+    b = list(BLOCK).index(color)
     start = base_info()
     start["contacts"] = start["contacts"].copy()
-    start["contacts"][0] = False
-    start["contacts"][0, S] = True
-    assert done(start, lifted("red", 0.035)) == {"lift_red_block_slider"}
-    start["contacts"][0] = False
-    start["contacts"][0, D] = True
-    assert done(start, lifted("red", 0.035)) == set()  # the drawer needs 5 cm
-    assert done(start, lifted("red", 0.06)) == {"lift_red_block_drawer"}
+    start["contacts"][b] = False
+    start["contacts"][b, S] = True
+    assert done(start, lifted(color, 0.035)) == {f"lift_{color}_block_slider"}
+    assert done(start, lifted(color, 0.025)) == set()
+    start["contacts"][b] = False
+    start["contacts"][b, D] = True
+    assert done(start, lifted(color, 0.035)) == set()  # the drawer needs 5 cm
+    assert done(start, lifted(color, 0.06)) == {f"lift_{color}_block_drawer"}
 
 
+@pytest.mark.parametrize("color", list(BLOCK))
 @pytest.mark.parametrize("sign,side", [(-1, "right"), (1, "left")])
-def test_rotate(sign, side):
-    end = base_info(block_euler=np.array([[0.0, 0.0, sign * 1.1], [0, 0, 0], [0, 0, 0]]))
-    assert done(base_info(), end) == {f"rotate_red_block_{side}"}
-    tilted = base_info(block_euler=np.array([[0.6, 0.0, sign * 1.1], [0, 0, 0], [0, 0, 0]]))
-    assert done(base_info(), tilted) == set()
-    held = lifted("red", 0.0)
-    held["block_euler"] = end["block_euler"]
+def test_rotate(color, sign, side):
+    b = list(BLOCK).index(color)
+    euler = np.zeros((3, 3))
+    euler[b, 2] = sign * 1.1
+    end = base_info(block_euler=euler)
+    assert done(base_info(), end) == {f"rotate_{color}_block_{side}"}
+    tilted = euler.copy()
+    tilted[b, 0] = 0.6
+    assert done(base_info(), base_info(block_euler=tilted)) == set()
+    assert done(base_info(), base_info(block_euler=0.9 * euler)) == set()  # 57 deg is not enough
+    held = lifted(color, 0.0)
+    held["block_euler"] = euler
     assert done(base_info(), held) == set()  # must rest on something other than the robot at the end
 
 
+@pytest.mark.parametrize("color", list(BLOCK))
 @pytest.mark.parametrize("dx,side", [(0.12, "right"), (-0.12, "left")])
-def test_push(dx, side):
+def test_push(color, dx, side):
+    b = list(BLOCK).index(color)
     end = base_info()
     end["block_pos"] = end["block_pos"].copy()
-    end["block_pos"][1, 0] += dx
-    assert done(base_info(), end) == {f"push_blue_block_{side}"}
-    end["block_pos"][1, 0] -= 0.5 * dx
+    end["block_pos"][b, 0] += dx
+    assert done(base_info(), end) == {f"push_{color}_block_{side}"}
+    end["block_pos"][b, 0] -= 0.5 * dx
     assert done(base_info(), end) == set()
 
 

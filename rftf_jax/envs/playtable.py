@@ -191,6 +191,19 @@ class EnvState:
     step: jax.Array
 
 
+def where_state(pred: jax.Array, on_true: EnvState, on_false: EnvState) -> EnvState:
+    """`on_true` where `pred` else `on_false`, for one env's states (a scalar `pred` inside vmap).
+
+    The physics data goes through `mjx.Data.where`, since Warp's contact buffers are shared by the
+    whole batch and must not be selected leaf by leaf.
+    """
+    data = on_false.data.where(pred, on_true.data)
+    rest = jax.tree.map(
+        lambda x, y: jnp.where(pred, x, y), on_true.replace(data=None), on_false.replace(data=None)
+    )
+    return rest.replace(data=data)
+
+
 def _ids(m: mujoco.MjModel, kind: mujoco.mjtObj, names) -> np.ndarray:
     out = np.array([mujoco.mj_name2id(m, kind, n) for n in names], dtype=np.int32)
     missing = [n for n, i in zip(names, out, strict=True) if i < 0]

@@ -1,0 +1,78 @@
+"""The batched episode rollout: episodes end at success or at the horizon, padding is frozen."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rftf_jax import rollout
+from rftf_jax.envs import make_env, scripted
+from rftf_jax.tasks import TASK_NAMES, encode_state
+
+HORIZON = 45
+INIT = encode_state(
+    dict(
+        led=0,
+        lightbulb=0,
+        slider="right",
+        drawer="closed",
+        red_block="table",
+        blue_block="slider_left",
+        pink_block="slider_right",
+        grasped=0,
+    )
+)
+
+
+def press_init(key, task_id, state):
+    return state.obs.layout[6:9], state.target_euler[2]
+
+
+def press_act(key, task_id, phrasing_id, state, carry):
+    """Presses the button once, between steps 15 and 35."""
+    cap, yaw = carry
+    t = state.step
+    depth = jnp.where((t >= 15) & (t < 35), 0.012 + 0.0115 - 0.018, 0.08)
+    goal = cap + jnp.stack([0.0, 0.0, depth])
+    return scripted.servo_action(state, goal, yaw, -1.0), carry
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    env = make_env("ABCD")
+    run = rollout.make_rollout(env, press_init, press_act, HORIZON)
+    tasks = jnp.asarray([TASK_NAMES.index("turn_on_led"), TASK_NAMES.index("open_drawer")], jnp.int32)
+    eps, final = run(
+        jax.random.PRNGKey(0),
+        jnp.asarray([3, 1], jnp.int32),
+        jnp.tile(jnp.asarray(INIT), (2, 1)),
+        tasks,
+        jnp.asarray([0, 1], jnp.int32),
+    )
+    return jax.tree.map(np.asarray, eps), final
+
+
+def test_shapes(episodes):
+    eps, _ = episodes
+    assert eps.robot_obs.shape == (2, HORIZON + 1, 15)
+    assert eps.scene_obs.shape == (2, HORIZON + 1, 24)
+    assert eps.layout.shape == (2, HORIZON + 1, 12)
+    assert eps.actions.shape == (2, HORIZON, 7)
+    assert eps.valid.shape == (2, HORIZON + 1)
+
+
+def test_success_ends_the_episode(episodes):
+    eps, final = episodes
+    # env 0 turns the LED on (its task) and stops there; env 1 never opens the drawer
+    assert eps.success.tolist() == [True, False]
+    n = int(eps.length[0])
+    assert 15 < n < 35
+    assert eps.valid[0, : n + 1].all() and not eps.valid[0, n + 1 :].any()
+    assert eps.valid[1].all() and int(eps.length[1]) == HORIZON
+    # the LED is the scene_obs entry 5; the last valid frame shows it on, and the padding is frozen
+    assert eps.scene_obs[0, n, 5] == 1.0 and eps.scene_obs[0, n - 1, 5] == 0.0
+    np.testing.assert_array_equal(
+        eps.robot_obs[0, n:], np.broadcast_to(eps.robot_obs[0, n], (HORIZON + 1 - n, 15))
+    )
+    assert int(final.step[0]) == n and int(final.step[1]) == HORIZON
+    assert eps.task_id.tolist() == [TASK_NAMES.index("turn_on_led"), TASK_NAMES.index("open_drawer")]

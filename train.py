@@ -2,6 +2,7 @@
 
 Stages land one by one (see the issues); what exists now:
   scenes  build the four scenes, run a short scripted motion in a batch that mixes them, print a summary.
+  demos   run the scripted experts in batched episodes and write a demonstration dataset (--out).
 """
 
 from __future__ import annotations
@@ -9,8 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-STAGES = ("scenes",)
-PLANNED = ("demos", "bc", "value", "ppo", "all")
+STAGES = ("scenes", "demos")
+PLANNED = ("bc", "value", "ppo", "all")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -23,12 +24,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=60, help="control steps (default: 60)")
     parser.add_argument("--impl", default=None, choices=("jax", "warp"), help="MJX implementation")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default=None, help="write the summary as JSON here")
+    parser.add_argument("--out", default=None, help="scenes: summary JSON; demos: dataset directory")
+    parser.add_argument("--episodes", type=int, default=64, help="demos: episodes to write")
+    parser.add_argument("--batch", type=int, default=16, help="demos: envs per compiled rollout")
+    parser.add_argument("--horizon", type=int, default=360, help="demos: step limit of an episode")
+    parser.add_argument("--overwrite", action="store_true", help="demos: replace an existing dataset")
     args = parser.parse_args(argv)
     if args.stage in PLANNED:
         parser.error(f"stage {args.stage!r} is not implemented yet (tracked in the issues)")
     if args.stage not in STAGES:
         parser.error(f"unknown stage {args.stage!r}; choose one of {', '.join(STAGES)}")
+
+    if args.stage == "demos":
+        return _demos(parser, args)
 
     from rftf_jax.envs import demo
 
@@ -39,6 +47,36 @@ def main(argv: list[str] | None = None) -> int:
     demo.print_summary(summary)
     if args.out:
         demo.write_json(summary, args.out)
+    return 0
+
+
+def _demos(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    import json
+
+    from rftf_jax import demos
+
+    try:
+        from rftf_jax import experts
+    except ImportError as err:
+        parser.error(f"the scripted experts are not available yet ({err}); see the demonstrations issue")
+    out = args.out or f"runs/demos/{args.env}"
+    cfg = demos.DemoConfig(
+        scenes=args.env,
+        episodes=args.episodes,
+        batch=args.batch,
+        horizon=args.horizon,
+        seed=args.seed,
+        impl=args.impl,
+    )
+
+    def act(key, task_id, phrasing_id, state, carry):
+        return experts.expert_act(key, task_id, state, carry)
+
+    try:
+        summary = demos.generate(cfg, out, experts.expert_init, act, overwrite=args.overwrite)
+    except (ValueError, FileExistsError) as err:
+        parser.error(str(err))
+    print(json.dumps(summary, indent=2))
     return 0
 
 

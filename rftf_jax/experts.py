@@ -1,0 +1,473 @@
+"""Scripted experts for the 34 CALVIN tasks: closed-loop waypoint programs on privileged state.
+
+`expert_init(key, task_id, env_state) -> ExpertState` and
+`expert_act(key, task_id, env_state, expert_state) -> (action [7], ExpertState)` are pure functions of
+one env (callers vmap); `task_id` may be traced, so one batch can hold different tasks in different
+scenes. Actions are CALVIN's 7-D cartesian_rel, made by `rftf_jax.envs.scripted.servo_action`.
+
+How it works. Every task maps to one of a few *programs* (`PROGRAMS`): a list of waypoints, each a goal
+position (a reference point + an offset), a goal yaw (one of a few reference yaws), a gripper command,
+a speed cap and an exit condition (the tcp within `tol` of the goal and the target yaw within
+`YAW_TOL`, after at least `min_steps`; or `max_steps` in the phase). A phase counter walks through
+the waypoints; the last one holds. The reference points and yaws are worked out once at
+`expert_init` from privileged state (block poses and contacts in `EnvState.info`, fixture handles in
+`EnvState.obs.layout`) and remembered in `ExpertState`:
+
+  refs: TCP0 (tcp at the start), BLOCK (the target block, live), BLOCK0 (its start position),
+        GOAL_A, GOAL_B (task-specific goals, e.g. the place target), HANDLE0 (the fixture handle's
+        start position).
+  yaws: YAW0 (the start yaw), GRASP (across the target block's short side), PLACE (the yaw to set the
+        block down with), FIXTURE (finger axis along world y for the drawer bar, along x otherwise).
+
+Which block. Tasks that name a block use it. The others choose at `expert_init`: place_in_slider,
+place_in_drawer and stack_block take the block the robot alone holds if there is one, else a table
+block (stack_block: the one nearest another table block, which becomes the base); unstack_block takes
+the top block of a stack; push_into_drawer the block that touches only the table.
+
+Lift-then-place. `PlaytableEnv.reset` cannot start with a block in the hand (nor stacked, nor in the
+drawer), so place_in_slider, place_in_drawer and stack_block episodes are *lift-then-place*: when no
+block is held at `expert_init` the expert first grasps and lifts the chosen block, then carries and
+releases it; when one is held (e.g. after a lift_* task in a chain) it starts at the carry. Their
+success rules compare against the state when the robot held the block: take `start_info` at the
+moment `placing(expert_state)` first turns true (the tests do). unstack_block and lift_*_block_drawer
+need a start that only other tasks reach (stack_block, place_in_drawer): chain them.
+
+Choices and differences from CALVIN's demonstrations:
+- push_into_drawer is done as pick-and-place into the open drawer (grasp, carry over the drawer,
+  release): its rule only asks that the block touched the table alone at the start and rests in the
+  drawer, untouched by the robot, at the end; a push over the table edge needs the block in the
+  drawer's x range and came out less reliable.
+- place_in_slider puts the block on the shelf side the door leaves free (`ExpertConfig.slider_side
+  = "free"`: right when the slider is left, left when it is right). CALVIN's symbolic effect names the
+  other side (slider=right -> block slider_right); "symbolic" follows that instead. Our door does not
+  collide, so both are reachable.
+- rotate grasps the block, lifts it 1.5 cm, turns it by 90 deg about z, sets it down and lets go.
+- Fixtures are grasped (drawer bar, slider handle, switch handle) and moved; the button is pressed
+  with closed fingers, pads 1.8 cm below the cap's top.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from rftf_jax.envs import layouts
+from rftf_jax.envs.playtable import SLIDER_MIDDLE, SURFACES, EnvConfig, EnvState
+from rftf_jax.envs.scripted import grasp_yaw, servo_action, wrap_angle
+from rftf_jax.tasks import symbolic
+
+__all__ = [
+    "ExpertConfig",
+    "ExpertState",
+    "PROGRAM_NAMES",
+    "TASK_PROGRAM",
+    "expert_act",
+    "expert_init",
+    "placing",
+    "done",
+]
+
+ROBOT, TABLE, SLIDER, DRAWER = (SURFACES.index(s) for s in ("robot", "table", "slider", "drawer"))
+BLOCK_COLS = np.array([SURFACES.index(c) for c in ("red", "blue", "pink")])
+
+# Reference points and yaws a waypoint can name.
+TCP0, BLOCK, BLOCK0, GOAL_A, GOAL_B, HANDLE0 = range(6)
+YAW0, GRASP, PLACE, FIXTURE = range(4)
+OPEN, CLOSE = 1.0, -1.0
+
+CARRY_Z = 0.63  # tcp height while carrying a block (its bottom clears every block top)
+LIFT_UP = 0.12  # lift height above the block's start
+HOVER = 0.08  # approach height above a grasp or press point
+PUSH_GAP = 0.025  # gap between the pads and the block face before a push
+PUSH_TRAVEL = 0.15
+DRAWER_TRAVEL = 0.2
+DRAWER_CLOSE_TRAVEL = 0.18
+SLIDER_TRAVEL = 0.2
+SWITCH_TRAVEL = 0.07
+DRAWER_APPROACH_DY = -0.012  # keeps the +y pad clear of the table's front edge on the way down
+YAW_TOL = 0.03
+BIG = 10_000
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+    """Expert options. The defaults are noise-free (for measuring).
+
+    Attributes:
+      action_noise: std of Gaussian noise added to the 6 motion dims of every action (then clipped).
+      timing_jitter: each waypoint's minimum steps grow by a per-episode random 0..timing_jitter.
+      goal_jitter: std (m) of a per-episode random xy offset added to the approach goals.
+      slider_side: "free" (the side the door leaves open) or "symbolic" (CALVIN's effect) for
+        place_in_slider.
+      env_config: the env's EnvConfig (action scales).
+    """
+
+    action_noise: float = 0.0
+    timing_jitter: int = 0
+    goal_jitter: float = 0.0
+    slider_side: str = "free"
+    env_config: EnvConfig = EnvConfig()
+
+
+# --------------------------------------------------------------------------------------------------
+# Programs: (ref, offset, yaw, gripper, speed, tol, min_steps, max_steps)
+
+
+def _wp(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN, speed=1.0, tol=0.01, min_steps=0, max_steps=60):
+    return (ref, tuple(off), yaw, grip, speed, tol, min_steps, max_steps)
+
+
+def _hold(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN):
+    return _wp(ref, off, yaw, grip, max_steps=BIG)
+
+
+_GRASP_BLOCK = [
+    _wp(BLOCK, (0, 0, HOVER), tol=0.01, max_steps=60),
+    _wp(BLOCK, (0, 0, 0), speed=0.6, tol=0.006, max_steps=30),
+    _wp(BLOCK0, (0, 0, 0), grip=CLOSE, min_steps=12, max_steps=12, tol=1.0),
+]
+_LIFT = [*_GRASP_BLOCK, _wp(BLOCK0, (0, 0, LIFT_UP), grip=CLOSE, speed=0.6, max_steps=40)]
+CARRY_PHASE = len(_LIFT)  # first waypoint after the lift: where a held-block start begins
+
+
+def _place(release_dz):
+    return [
+        *_LIFT,
+        _wp(GOAL_B, yaw=PLACE, grip=CLOSE, speed=0.8, tol=0.015, max_steps=80),
+        _wp(GOAL_A, (0, 0, release_dz), yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.006, max_steps=40),
+        _wp(GOAL_A, (0, 0, release_dz), yaw=PLACE, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
+        _wp(GOAL_A, (0, 0, 0.1), yaw=PLACE, grip=OPEN, max_steps=30),
+        _hold(GOAL_A, (0, 0, 0.1), yaw=PLACE),
+    ]
+
+
+def _push(grip=CLOSE):
+    return [
+        _wp(GOAL_A, (0, 0, HOVER), yaw=YAW0, grip=grip, max_steps=60),
+        _wp(GOAL_A, yaw=YAW0, grip=grip, speed=0.6, tol=0.006, max_steps=30),
+        _wp(GOAL_B, yaw=YAW0, grip=grip, speed=0.4, tol=0.008, max_steps=45),
+        _wp(GOAL_B, (0, 0, HOVER), yaw=YAW0, grip=grip, max_steps=30),
+        _hold(GOAL_B, (0, 0, HOVER), yaw=YAW0, grip=grip),
+    ]
+
+
+def _fixture(move, approach=(0.0, 0.0, 0.0)):
+    """Grasp a handle at HANDLE0 (+ approach offset), move it by `move`, let go, back off upwards."""
+    ax, ay, az = approach
+    mx, my, mz = move
+    return [
+        _wp(HANDLE0, (ax, ay, az + HOVER), yaw=FIXTURE, max_steps=70),
+        _wp(HANDLE0, (ax, ay, az), yaw=FIXTURE, speed=0.6, tol=0.006, max_steps=30),
+        _wp(HANDLE0, (0, 0, 0), yaw=FIXTURE, grip=CLOSE, tol=1.0, min_steps=10, max_steps=10),
+        _wp(HANDLE0, (mx, my, mz), yaw=FIXTURE, grip=CLOSE, speed=0.5, tol=0.01, max_steps=60),
+        _wp(HANDLE0, (mx, my, mz), yaw=FIXTURE, grip=OPEN, tol=1.0, min_steps=8, max_steps=8),
+        _wp(HANDLE0, (mx, my, mz + HOVER), yaw=FIXTURE, max_steps=30),
+        _hold(HANDLE0, (mx, my, mz + HOVER), yaw=FIXTURE),
+    ]
+
+
+_BUTTON_PRESS_DZ = 0.012 + 0.0115 - 0.018  # pads 1.8 cm below the cap's top (cap centre + this)
+
+PROGRAMS: dict[str, list] = {
+    "lift": [*_LIFT, _hold(BLOCK0, (0, 0, LIFT_UP), grip=CLOSE)],
+    "place": _place(0.012),
+    "rotate": [
+        *_GRASP_BLOCK,
+        _wp(BLOCK0, (0, 0, 0.015), grip=CLOSE, speed=0.5, max_steps=12),
+        _wp(BLOCK0, (0, 0, 0.015), yaw=PLACE, grip=CLOSE, tol=0.006, min_steps=20, max_steps=50),
+        _wp(BLOCK0, (0, 0, 0.003), yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.005, max_steps=12),
+        _wp(BLOCK0, (0, 0, 0.003), yaw=PLACE, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
+        _wp(BLOCK0, (0, 0, 0.1), yaw=PLACE, max_steps=30),
+        _hold(BLOCK0, (0, 0, 0.1), yaw=PLACE),
+    ],
+    "push": _push(),
+    "drawer_open": _fixture((0, -DRAWER_TRAVEL, 0), (0, DRAWER_APPROACH_DY, 0)),
+    "drawer_close": _fixture((0, DRAWER_CLOSE_TRAVEL, 0), (0, DRAWER_APPROACH_DY, 0)),
+    "slider_left": _fixture((-SLIDER_TRAVEL, 0, 0)),
+    "slider_right": _fixture((SLIDER_TRAVEL, 0, 0)),
+    "switch_up": _fixture((0, 0, SWITCH_TRAVEL)),
+    "switch_down": _fixture((0, 0, -SWITCH_TRAVEL)),
+    "button": [
+        _wp(HANDLE0, (0, 0, HOVER), yaw=YAW0, grip=CLOSE, max_steps=60),
+        _wp(HANDLE0, (0, 0, _BUTTON_PRESS_DZ), yaw=YAW0, grip=CLOSE, tol=0.004, min_steps=8, max_steps=20),
+        _wp(HANDLE0, (0, 0, HOVER), yaw=YAW0, grip=CLOSE, max_steps=25),
+        _hold(HANDLE0, (0, 0, HOVER), yaw=YAW0, grip=CLOSE),
+    ],
+}
+PROGRAM_NAMES = tuple(PROGRAMS)
+N_WAYPOINTS = max(len(p) for p in PROGRAMS.values())
+
+
+def _program_tables():
+    n_p = len(PROGRAMS)
+    ref = np.zeros((n_p, N_WAYPOINTS), np.int32)
+    off = np.zeros((n_p, N_WAYPOINTS, 3), np.float32)
+    yaw = np.zeros((n_p, N_WAYPOINTS), np.int32)
+    grip = np.zeros((n_p, N_WAYPOINTS), np.float32)
+    speed = np.zeros((n_p, N_WAYPOINTS), np.float32)
+    tol = np.zeros((n_p, N_WAYPOINTS), np.float32)
+    mins = np.zeros((n_p, N_WAYPOINTS), np.int32)
+    maxs = np.zeros((n_p, N_WAYPOINTS), np.int32)
+    for p, prog in enumerate(PROGRAMS.values()):
+        prog = prog + [prog[-1]] * (N_WAYPOINTS - len(prog))  # pad with the final hold
+        for w, (r, o, y, g, s, t, mn, mx) in enumerate(prog):
+            ref[p, w], off[p, w], yaw[p, w], grip[p, w] = r, o, y, g
+            speed[p, w], tol[p, w], mins[p, w], maxs[p, w] = s, t, mn, mx
+    return ref, off, yaw, grip, speed, tol, mins, maxs
+
+
+_TABLES = _program_tables()
+_N_STEPS = np.array([len(p) for p in PROGRAMS.values()], np.int32)
+
+# Per task: program, named block (-1: chosen at init), direction (+1 / -1: push x, rotate sign),
+# kind (how the goals are made).
+K_LIFT, K_ROTATE, K_PUSH, K_FIXTURE, K_SLIDER_PLACE, K_DRAWER_PLACE, K_STACK, K_UNSTACK, K_INTO = range(9)
+
+
+def _task_table():
+    prog, block, sign, kind, handle = [], [], [], [], []
+    names = symbolic.TASK_NAMES
+    for name in names:
+        p, b, s, k, h = "lift", -1, 0.0, K_LIFT, 0
+        for c, color in enumerate(("red", "blue", "pink")):
+            if f"_{color}_" in name:
+                b = c
+        if name.startswith("rotate_"):
+            p, k, s = "rotate", K_ROTATE, (-1.0 if name.endswith("right") else 1.0)
+        elif name.startswith("push_") and name != "push_into_drawer":
+            p, k, s = "push", K_PUSH, (1.0 if name.endswith("right") else -1.0)
+        elif name.startswith("lift_"):
+            p, k = "lift", K_LIFT
+        elif name == "move_slider_left":
+            p, k, h = "slider_left", K_FIXTURE, 1
+        elif name == "move_slider_right":
+            p, k, h = "slider_right", K_FIXTURE, 1
+        elif name == "open_drawer":
+            p, k, h = "drawer_open", K_FIXTURE, 0
+        elif name == "close_drawer":
+            p, k, h = "drawer_close", K_FIXTURE, 0
+        elif name == "turn_on_lightbulb":
+            p, k, h = "switch_up", K_FIXTURE, 3
+        elif name == "turn_off_lightbulb":
+            p, k, h = "switch_down", K_FIXTURE, 3
+        elif name in ("turn_on_led", "turn_off_led"):
+            p, k, h = "button", K_FIXTURE, 2
+        elif name == "place_in_slider":
+            p, k = "place", K_SLIDER_PLACE
+        elif name == "place_in_drawer":
+            p, k = "place", K_DRAWER_PLACE
+        elif name == "stack_block":
+            p, k = "place", K_STACK
+        elif name == "unstack_block":
+            p, k = "place", K_UNSTACK
+        elif name == "push_into_drawer":
+            p, k = "place", K_INTO
+        else:  # pragma: no cover
+            raise AssertionError(name)
+        prog.append(PROGRAM_NAMES.index(p))
+        block.append(b)
+        sign.append(s)
+        kind.append(k)
+        handle.append(h)
+    return (np.array(prog, np.int32), np.array(block, np.int32), np.array(sign, np.float32),
+            np.array(kind, np.int32), np.array(handle, np.int32))  # fmt: skip
+
+
+TASK_PROGRAM, TASK_BLOCK, TASK_SIGN, TASK_KIND, TASK_HANDLE = _task_table()
+# Block half extents per scene [4, 3, 3] (global scene ids A..D).
+_BLOCK_HALF = np.stack([layouts.layout(s).block_half_sizes for s in layouts.SCENES]).astype(np.float32)
+BLOCK_HEIGHT = 2 * float(_BLOCK_HALF[0, 0, 2])
+
+
+@struct.dataclass
+class ExpertState:
+    """Per-episode expert memory.
+
+    Attributes:
+      phase: [] int32 waypoint index in the task's program.
+      t_phase: [] int32 steps spent in the current phase.
+      block: [] int32 the block the task works on (0 red, 1 blue, 2 pink).
+      refs: [6, 3] reference points TCP0, BLOCK (overwritten live), BLOCK0, GOAL_A, GOAL_B, HANDLE0.
+      yaws: [4] reference yaws YAW0, GRASP, PLACE, FIXTURE.
+      extra_wait: [N_WAYPOINTS] int32 per-episode timing jitter added to each waypoint's min steps.
+      goal_noise: [3] per-episode offset added to the approach goals.
+    """
+
+    phase: jax.Array
+    t_phase: jax.Array
+    block: jax.Array
+    refs: jax.Array
+    yaws: jax.Array
+    extra_wait: jax.Array
+    goal_noise: jax.Array
+
+
+def _only_robot(c):
+    return c[:, ROBOT] & ~jnp.any(c[:, 1:], axis=1)
+
+
+def _first(mask, score=None):
+    """Index of the best True entry of a [3] mask (highest score, else the first), 0 if none."""
+    score = jnp.zeros(mask.shape) if score is None else score
+    return jnp.argmax(jnp.where(mask, score, -1e9))
+
+
+def expert_init(
+    key: jax.Array, task_id: jax.Array, env_state: EnvState, config: ExpertConfig = ExpertConfig()
+):
+    """The expert's memory at the start of an episode of task `task_id` (may be traced)."""
+    info = env_state.info
+    task_id = jnp.asarray(task_id, jnp.int32)
+    kind = jnp.asarray(TASK_KIND)[task_id]
+    sign = jnp.asarray(TASK_SIGN)[task_id]
+    named = jnp.asarray(TASK_BLOCK)[task_id]
+    c = info.contacts
+    pos = info.block_pos
+    half = jnp.asarray(_BLOCK_HALF)[env_state.scene_id]  # [3, 3]
+    yaw_b = info.block_euler[:, 2]
+    tcp0 = info.tcp_pos
+    yaw0 = env_state.target_euler[2]
+
+    held = _only_robot(c)
+    any_held = jnp.any(held)
+    on_table = c[:, TABLE] & ~c[:, ROBOT]
+    only_table = c[:, TABLE] & ~jnp.any(jnp.delete(c, TABLE, axis=1), axis=1)
+    on_blocks = jnp.any(c[:, BLOCK_COLS], axis=1) & ~c[:, TABLE] & ~c[:, SLIDER] & ~c[:, DRAWER]
+
+    # Pairwise xy distances, for choosing a stack base.
+    dxy = jnp.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=-1) + jnp.eye(3) * 1e3
+    base_dist = jnp.where(on_table[None, :], dxy, 1e3)  # [top, base]
+    nearest_base = jnp.argmin(base_dist, axis=1)
+    nearest_dist = jnp.min(base_dist, axis=1)
+
+    # Which block.
+    chosen_place = jnp.where(any_held, jnp.argmax(held), _first(on_table | c[:, SLIDER] | c[:, DRAWER]))
+    stack_top = jnp.where(any_held, jnp.argmax(held), _first(on_table, -nearest_dist))
+    unstack_top = _first(on_blocks | jnp.any(c[:, BLOCK_COLS], axis=1), pos[:, 2])
+    into_block = _first(only_table | on_table)
+    block = jnp.select(
+        [named >= 0, kind == K_STACK, kind == K_UNSTACK, kind == K_INTO],
+        [named, stack_top, unstack_top, into_block],
+        chosen_place,
+    ).astype(jnp.int32)
+    b_pos = pos[block]
+    b_half = half[block]
+    b_yaw = yaw_b[block]
+
+    # Yaws.
+    rot = sign * jnp.pi / 2
+    yaw_grasp = jnp.where(kind == K_ROTATE, grasp_yaw(b_yaw, yaw0 - rot / 2), grasp_yaw(b_yaw, yaw0))
+    yaw_grasp = jnp.where(held[block], yaw0, yaw_grasp)
+    base = nearest_base[block]
+    yaw_place = jnp.select(
+        [kind == K_ROTATE, kind == K_STACK], [yaw_grasp + rot, grasp_yaw(yaw_b[base], yaw_grasp)], yaw_grasp
+    )
+    handle_id = jnp.asarray(TASK_HANDLE)[task_id]
+    lay = env_state.obs.layout.reshape(4, 3)
+    handle0 = lay[handle_id]
+    yaw_fixture = jnp.where(handle_id == 0, grasp_yaw(0.0, yaw0), grasp_yaw(jnp.pi / 2, yaw0))
+
+    # Goals. GOAL_A: where the block (or the pads) should end up; GOAL_B: the carry / push end point.
+    ext_x = jnp.abs(b_half[0] * jnp.cos(b_yaw)) + jnp.abs(b_half[1] * jnp.sin(b_yaw))
+    push_start = b_pos + jnp.array([-1.0, 0.0, 0.0]) * sign * (ext_x + PUSH_GAP) + jnp.array([0, 0, -0.005])
+    push_end = push_start + jnp.array([1.0, 0.0, 0.0]) * sign * PUSH_TRAVEL
+
+    slider_left = info.slider > SLIDER_MIDDLE
+    right_side = slider_left if config.slider_side == "free" else ~slider_left
+    mount_x = info.shelf_center_x - 0.005
+    # Candidate spots on the chosen shelf side; the one farthest from the other blocks.
+    cand_x = mount_x + jnp.where(right_side, jnp.array([0.14, 0.09, 0.19]), jnp.array([-0.24, -0.29, -0.19]))
+    cand = jnp.stack([cand_x, jnp.full(3, 0.085), jnp.full(3, layouts.SHELF_TOP_Z + half[block, 2])], -1)
+    others = jnp.arange(3) != block
+    d_c = jnp.linalg.norm(cand[:, None, :2] - pos[None, :, :2], axis=-1)
+    d_c = jnp.min(jnp.where(others[None, :], d_c, 1e3), axis=1)
+    shelf_goal = cand[jnp.argmax(d_c - jnp.array([0.0, 0.01, 0.01]))]
+
+    drawer_handle = lay[0]
+    drawer_bottom_top = drawer_handle[2] - 0.06  # handle at mount + 0.02, bottom's top at mount - 0.04
+    drawer_goal = jnp.stack(
+        [drawer_handle[0], 0.5 * (drawer_handle[1] + 0.06 - 0.245), drawer_bottom_top + half[block, 2]]
+    )
+    stack_goal = pos[base] + jnp.array([0.0, 0.0, BLOCK_HEIGHT])
+    table_dx = jnp.where(b_pos[0] > 0.12, -0.11, 0.11)
+    unstack_goal = jnp.stack([b_pos[0] + table_dx, b_pos[1], layouts.TABLE_TOP_Z + half[block, 2]])
+    place_goal = jnp.select(
+        [kind == K_SLIDER_PLACE, kind == K_STACK, kind == K_UNSTACK],
+        [shelf_goal, stack_goal, unstack_goal],
+        drawer_goal,
+    )
+    carry = place_goal.at[2].set(CARRY_Z)
+    is_push = kind == K_PUSH
+    goal_a = jnp.where(is_push, push_start, place_goal)
+    goal_b = jnp.where(is_push, push_end, carry)
+
+    refs = jnp.stack([tcp0, b_pos, b_pos, goal_a, goal_b, handle0])
+    yaws = jnp.stack([yaw0, yaw_grasp, yaw_place, yaw_fixture])
+    k_wait, k_goal = jax.random.split(key)
+    extra_wait = jax.random.randint(k_wait, (N_WAYPOINTS,), 0, config.timing_jitter + 1)
+    goal_noise = config.goal_jitter * jax.random.normal(k_goal, (3,)) * jnp.array([1.0, 1.0, 0.0])
+    uses_lift = jnp.asarray(TASK_PROGRAM)[task_id] == PROGRAM_NAMES.index("place")
+    phase0 = jnp.where(uses_lift & held[block] & (kind != K_UNSTACK), CARRY_PHASE, 0)
+    return ExpertState(
+        phase=jnp.asarray(phase0, jnp.int32),
+        t_phase=jnp.int32(0),
+        block=block,
+        refs=refs,
+        yaws=yaws,
+        extra_wait=extra_wait,
+        goal_noise=goal_noise,
+    )
+
+
+def expert_act(
+    key: jax.Array,
+    task_id: jax.Array,
+    env_state: EnvState,
+    expert_state: ExpertState,
+    config: ExpertConfig = ExpertConfig(),
+) -> tuple[jax.Array, ExpertState]:
+    """One expert action [7] (cartesian_rel) and the updated expert memory."""
+    es = expert_state
+    prog = jnp.asarray(TASK_PROGRAM)[jnp.asarray(task_id, jnp.int32)]
+    ref_t, off_t, yaw_t, grip_t, speed_t, tol_t, min_t, max_t = (jnp.asarray(t) for t in _TABLES)
+    w = es.phase
+    refs = es.refs.at[BLOCK].set(env_state.info.block_pos[es.block])
+    # Approach waypoints (those that end above something, or the first of a program) get the jitter.
+    noise = jnp.where(w <= 1, es.goal_noise, 0.0)
+    goal = refs[ref_t[prog, w]] + off_t[prog, w] + noise
+    yaw = es.yaws[yaw_t[prog, w]]
+    grip = grip_t[prog, w]
+    action = servo_action(env_state, goal, yaw, grip, config.env_config)
+    speed = speed_t[prog, w]
+    action = action.at[:3].set(jnp.clip(action[:3], -speed, speed))
+    if config.action_noise > 0:
+        eps = config.action_noise * jax.random.normal(key, (6,))
+        action = action.at[:6].set(jnp.clip(action[:6] + eps, -1.0, 1.0))
+
+    dist = jnp.linalg.norm(env_state.info.tcp_pos - goal)
+    yaw_err = jnp.abs(wrap_angle(yaw - env_state.target_euler[2]))
+    t = es.t_phase + 1
+    reached = (dist < tol_t[prog, w]) & (yaw_err < YAW_TOL) & (t >= min_t[prog, w] + es.extra_wait[w])
+    advance = reached | (t >= max_t[prog, w])
+    last = jnp.asarray(_N_STEPS)[prog] - 1
+    phase = jnp.minimum(w + advance.astype(jnp.int32), last)
+    new = es.replace(phase=phase, t_phase=jnp.where(advance, 0, t))
+    return action, new
+
+
+def placing(task_id: jax.Array, expert_state: ExpertState) -> jax.Array:
+    """[] bool: the expert is past the grasp and lift of a lift-then-place program (place_in_slider,
+    place_in_drawer, stack_block, push_into_drawer, unstack_block): take the success rule's
+    `start_info` at the first step this is true for the tasks whose rule starts from a held block."""
+    prog = jnp.asarray(TASK_PROGRAM)[jnp.asarray(task_id, jnp.int32)]
+    return (prog == PROGRAM_NAMES.index("place")) & (expert_state.phase >= CARRY_PHASE)
+
+
+def done(task_id: jax.Array, expert_state: ExpertState) -> jax.Array:
+    """[] bool: the expert reached its program's final (holding) waypoint."""
+    prog = jnp.asarray(TASK_PROGRAM)[jnp.asarray(task_id, jnp.int32)]
+    return expert_state.phase >= jnp.asarray(_N_STEPS)[prog] - 1

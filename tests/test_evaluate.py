@@ -1,0 +1,87 @@
+"""Chain evaluation: bookkeeping by hand, then a scripted policy whose outcomes are known."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rftf_jax import evaluate
+from rftf_jax.envs import make_env, scripted
+from rftf_jax.tasks import TASK_NAMES, encode_state
+
+
+def test_advance_by_hand():
+    adv = jax.jit(evaluate.advance, static_argnums=(4,))
+    i, s, d, sw = adv(jnp.int32(0), jnp.int32(3), jnp.bool_(False), jnp.bool_(True), 10)
+    assert (int(i), int(s), bool(d), bool(sw)) == (1, 0, False, True)
+    i, s, d, sw = adv(jnp.int32(1), jnp.int32(9), jnp.bool_(False), jnp.bool_(False), 10)
+    assert (int(i), int(s), bool(d), bool(sw)) == (1, 10, True, False)  # step limit reached
+    i, s, d, sw = adv(jnp.int32(1), jnp.int32(9), jnp.bool_(False), jnp.bool_(True), 10)
+    assert (int(i), int(s), bool(d)) == (2, 0, False)  # success on the last allowed step counts
+    i, s, d, sw = adv(jnp.int32(4), jnp.int32(2), jnp.bool_(False), jnp.bool_(True), 10)
+    assert (int(i), bool(d), bool(sw)) == (5, True, False)  # the fifth success ends the chain
+    i, s, d, sw = adv(jnp.int32(2), jnp.int32(4), jnp.bool_(True), jnp.bool_(True), 10)
+    assert (int(i), int(s), bool(d), bool(sw)) == (2, 4, True, False)  # an ended chain stays
+
+
+def test_summary_by_hand():
+    tasks = np.array([[0, 1, 2, 3, 4], [5, 6, 7, 8, 9], [0, 6, 2, 8, 4], [1, 1, 1, 1, 1]])
+    out = evaluate.summarize(np.array([5, 0, 2, 1]), tasks)
+    assert out["L1"] == 0.75 and out["L2"] == 0.5 and out["L3"] == 0.25 and out["L5"] == 0.25
+    assert out["avg_len"] == 2.0
+    # task 0 tried by chains 0 and 2, both succeeded; task 6 tried by chain 2 (pos 1, succeeded) and
+    # chain 1 never reached it; task 5 tried once by chain 1 and failed
+    assert out["per_task"][TASK_NAMES[0]] == {"attempts": 2, "success": 1.0}
+    assert out["per_task"][TASK_NAMES[5]] == {"attempts": 1, "success": 0.0}
+    # task 1: chain 0 position 1 (won), chain 3 positions 0 (won) and 1 (lost)
+    assert out["per_task"][TASK_NAMES[1]] == {"attempts": 3, "success": pytest.approx(2 / 3)}
+
+
+PERIOD, MAX_STEPS = 25, 40
+
+
+def press_init(key, task_id, state):
+    return state.obs.layout[6:9], state.target_euler[2]
+
+
+def periodic_press(key, task_id, phrasing_id, state, carry):
+    """Presses the button in steps 10..19 of every 25 (absolute env steps): toggles the LED at about
+    steps 13, 38, 63, 88, whatever the instruction."""
+    cap, yaw = carry
+    phase = state.step % PERIOD
+    depth = jnp.where((phase >= 10) & (phase < 20), 0.012 + 0.0115 - 0.018, 0.08)
+    return scripted.servo_action(state, cap + jnp.stack([0.0, 0.0, depth]), yaw, -1.0), carry
+
+
+@pytest.fixture(scope="module")
+def completed():
+    on, off, op, cl = (
+        TASK_NAMES.index(t) for t in ("turn_on_led", "turn_off_led", "open_drawer", "close_drawer")
+    )
+    tasks = jnp.asarray([[on, off, on, op, cl], [op, cl, on, off, on], [on, on, off, off, on]], jnp.int32)
+    init = encode_state(
+        dict(led=0, lightbulb=0, slider="right", drawer="closed", red_block="table",
+             blue_block="slider_left", pink_block="slider_right", grasped=0)
+    )  # fmt: skip
+    env = make_env("D")
+    run = evaluate.make_evaluator(env, press_init, periodic_press, max_steps=MAX_STEPS)
+    sc = jnp.full(3, 3, jnp.int32)
+    args = (sc, jnp.tile(jnp.asarray(init), (3, 1)), tasks)
+    first = np.asarray(run(jax.random.PRNGKey(0), *args))
+    again = np.asarray(run(jax.random.PRNGKey(0), *args))
+    return first, again, np.asarray(tasks)
+
+
+def test_chains_advance_on_success_and_stop_on_failure(completed):
+    done, _, _ = completed
+    # on, off, on succeed, open_drawer times out; open_drawer fails at once; the second
+    # turn_on_led starts with the LED on, so it can never fire
+    assert done.tolist() == [3, 0, 1]
+
+
+def test_same_seed_same_numbers(completed):
+    done, again, tasks = completed
+    np.testing.assert_array_equal(done, again)
+    out = evaluate.summarize(done, tasks)
+    assert out["L1"] == pytest.approx(2 / 3) and out["L3"] == pytest.approx(1 / 3)
+    assert out["avg_len"] == pytest.approx(4 / 3)

@@ -1,23 +1,101 @@
-"""Long-horizon CALVIN evaluation: `python eval.py --checkpoint <dir> --env D` (not implemented yet;
-tracked in the issues). For now it prints the first evaluation chains so the protocol can be checked."""
+"""Long-horizon CALVIN evaluation: `python eval.py --expert --env D --num-sequences 1000 --seeds 0 1 2`.
+
+Runs CALVIN's evaluation chains (5 instructions each, evaluation phrasings only, a chain stops at its
+first failure, 360 steps a subtask), all chains in parallel, and reports L1..L5 and Avg. Len. per seed
+and as mean/std, as JSON (--out) and as a markdown table. `--expert` evaluates the scripted expert (an
+upper bound); `--checkpoint` (a trained policy) comes with the behaviour-cloning stage.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
+import time
+
+import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--show-chains", type=int, default=3, help="print the first N evaluation chains")
-    parser.add_argument("--checkpoint", default=None)
-    args = parser.parse_args(argv)
-    if args.checkpoint is not None:
-        parser.error("policy evaluation is not implemented yet (tracked in the issues)")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    who = p.add_mutually_exclusive_group()
+    who.add_argument("--expert", action="store_true", help="evaluate the scripted expert")
+    who.add_argument("--checkpoint", default=None, help="policy checkpoint directory")
+    p.add_argument("--env", default="D", help="the scene to evaluate in (default D)")
+    p.add_argument("--num-sequences", type=int, default=1000)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--max-steps", type=int, default=360, help="steps allowed per subtask")
+    p.add_argument("--impl", default=None, choices=("jax", "warp"))
+    p.add_argument("--show-chains", type=int, default=0, help="only print the first N chains and exit")
+    p.add_argument("--out", default=None, help="write the results as JSON here")
+    args = p.parse_args(argv)
+
+    from rftf_jax.envs import layouts
+
+    if args.env not in layouts.SCENES or len(args.env) != 1:
+        p.error(f"--env must be one scene of {layouts.SCENES}, got {args.env!r}")
     from rftf_jax.tasks import chains
 
-    for state, tasks in chains.eval_sequences(1000)[: args.show_chains]:
-        print(state, "->", ", ".join(tasks))
+    if args.show_chains:
+        for state, tasks in chains.eval_sequences(1000)[: args.show_chains]:
+            print(state, "->", ", ".join(tasks))
+        return 0
+    if args.checkpoint is not None:
+        if not os.path.isdir(args.checkpoint):
+            p.error(f"checkpoint directory not found: {args.checkpoint}")
+        p.error("evaluating a policy checkpoint needs the behaviour-cloning stage, which is not built yet")
+    if not args.expert:
+        p.error("choose --expert or --checkpoint")
+    try:
+        from rftf_jax import experts
+    except ImportError as err:
+        p.error(f"the scripted experts are not available yet ({err})")
+
+    import jax
+
+    from rftf_jax import evaluate
+    from rftf_jax.envs import make_env
+
+    env = make_env(args.env, impl=args.impl)
+
+    def act(key, task_id, phrasing_id, state, carry):
+        return experts.expert_act(key, task_id, state, carry)
+
+    run = evaluate.make_evaluator(env, experts.expert_init, act, max_steps=args.max_steps)
+    setups = evaluate.eval_setups(args.num_sequences, args.env)
+    per_seed = {}
+    for seed in args.seeds:
+        t0 = time.perf_counter()
+        print(f"seed {seed}: {args.num_sequences} chains in scene {args.env}")
+        done = np.asarray(run(jax.random.PRNGKey(seed), *setups, progress=True))
+        res = evaluate.summarize(done, np.asarray(setups[2]))
+        res["wall_s"] = round(time.perf_counter() - t0, 1)
+        per_seed[str(seed)] = res
+    keys = [f"L{k}" for k in range(1, 6)] + ["avg_len"]
+    mean = {k: float(np.mean([r[k] for r in per_seed.values()])) for k in keys}
+    std = {k: float(np.std([r[k] for r in per_seed.values()])) for k in keys}
+    result = {
+        "policy": "expert",
+        "scene": args.env,
+        "num_sequences": args.num_sequences,
+        "max_steps": args.max_steps,
+        "impl": env.impl,
+        "device": str(jax.devices()[0].device_kind),
+        "per_seed": per_seed,
+        "mean": mean,
+        "std": std,
+    }
+    print("| seed | " + " | ".join(keys) + " | wall (s) |")
+    print("|---" * (len(keys) + 2) + "|")
+    for seed, r in per_seed.items():
+        print(f"| {seed} | " + " | ".join(f"{r[k]:.3f}" for k in keys) + f" | {r['wall_s']} |")
+    print("| mean | " + " | ".join(f"{mean[k]:.3f} +- {std[k]:.3f}" for k in keys) + " | |")
+    if args.out:
+        tmp = args.out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(result, f, indent=2)
+        os.replace(tmp, args.out)
     return 0
 
 

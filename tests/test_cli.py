@@ -1,0 +1,27 @@
+"""The command lines fail with clear messages on bad input (no simulation is run)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(*args):
+    return subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+def test_train_rejects_unknown_stage_and_scene():
+    out = run("train.py", "--stage", "fly")
+    assert out.returncode == 2 and "unknown stage" in out.stderr
+    out = run("train.py", "--stage", "value")
+    assert out.returncode == 2 and "not implemented yet" in out.stderr
+    out = run("train.py", "--env", "ABX", "--num-envs", "1", "--steps", "1")
+    assert out.returncode == 2 and "subset" in out.stderr
+
+
+def test_eval_rejects_bad_input():
+    out = run("eval.py", "--env", "E")
+    assert out.returncode == 2 and "one scene" in out.stderr
+    out = run("eval.py", "--checkpoint", "/no/such/dir")
+    assert out.returncode == 2 and "not found" in out.stderr

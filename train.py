@@ -3,6 +3,7 @@
 Stages land one by one (see the issues); what exists now:
   scenes  build the four scenes, run a short scripted motion in a batch that mixes them, print a summary.
   demos   run the scripted experts in batched episodes and write a demonstration dataset (--out).
+  value   train the value model on a dataset's successful episodes (--data), checkpoints in --out.
 """
 
 from __future__ import annotations
@@ -10,8 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-STAGES = ("scenes", "demos")
-PLANNED = ("bc", "value", "ppo", "all")
+STAGES = ("scenes", "demos", "value")
+PLANNED = ("bc", "ppo", "all")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,6 +30,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=16, help="demos: envs per compiled rollout")
     parser.add_argument("--horizon", type=int, default=360, help="demos: step limit of an episode")
     parser.add_argument("--overwrite", action="store_true", help="demos: replace an existing dataset")
+    parser.add_argument("--data", default=None, help="value: the demonstration dataset directory")
+    parser.add_argument("--init", default=None, help="value: base policy checkpoint (not available yet)")
+    parser.add_argument(
+        "--preset", default="paper", choices=("paper", "tiny"), help="value: model/training size"
+    )
     args = parser.parse_args(argv)
     if args.stage in PLANNED:
         parser.error(f"stage {args.stage!r} is not implemented yet (tracked in the issues)")
@@ -37,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.stage == "demos":
         return _demos(parser, args)
+    if args.stage == "value":
+        return _value(parser, args)
 
     from rftf_jax.envs import demo
 
@@ -75,6 +83,29 @@ def _demos(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     try:
         summary = demos.generate(cfg, out, experts.expert_init, act, overwrite=args.overwrite)
     except (ValueError, FileExistsError) as err:
+        parser.error(str(err))
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _value(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    import json
+
+    from rftf_jax import data, models, value_train
+
+    if args.data is None:
+        parser.error("--data <dataset directory> is required for --stage value")
+    if args.init is not None:
+        parser.error("--init needs a base-policy checkpoint from the behaviour-cloning stage, not built yet")
+    cfg = value_train.ValueTrainConfig(seed=args.seed)
+    if args.preset == "tiny":
+        cfg = value_train.ValueTrainConfig(
+            windows=8, lr=1e-3, seed=args.seed, model=models.ModelConfig.tiny()
+        )
+    out = args.out or f"runs/value/{args.env}"
+    try:
+        summary = value_train.train_value(cfg, args.data, out)
+    except (FileNotFoundError, data.DatasetFormatError, ValueError) as err:
         parser.error(str(err))
     print(json.dumps(summary, indent=2))
     return 0

@@ -101,6 +101,8 @@ class ExpertConfig:
       action_noise: std of Gaussian noise added to the 6 motion dims of every action (then clipped).
       timing_jitter: each waypoint's minimum steps grow by a per-episode random 0..timing_jitter.
       goal_jitter: std (m) of a per-episode random xy offset added to the approach goals.
+      push_style: "drag" (grasp the block and slide it 15 cm along the table, then let go) or "side"
+        (closed fingers beside the block push it; the arm's reach limits this near x = 0.33).
       slider_side: "free" (the side the door leaves open) or "symbolic" (CALVIN's effect) for
         place_in_slider.
       env_config: the env's EnvConfig (action scales).
@@ -110,6 +112,7 @@ class ExpertConfig:
     timing_jitter: int = 0
     goal_jitter: float = 0.0
     slider_side: str = "free"
+    push_style: str = "drag"
     env_config: EnvConfig = EnvConfig()
 
 
@@ -184,7 +187,16 @@ PROGRAMS: dict[str, list] = {
         _wp(BLOCK0, (0, 0, 0.1), yaw=PLACE, max_steps=30),
         _hold(BLOCK0, (0, 0, 0.1), yaw=PLACE),
     ],
-    "push": _push(),
+    "push_side": _push(),
+    "push_drag": [
+        *_GRASP_BLOCK,
+        _wp(BLOCK0, (0, 0, 0.006), grip=CLOSE, speed=0.5, tol=0.005, max_steps=10),
+        _wp(GOAL_A, (0, 0, 0.006), grip=CLOSE, speed=0.4, tol=0.008, max_steps=50),
+        _wp(GOAL_A, (0, 0, 0.0), grip=CLOSE, speed=0.5, tol=0.005, max_steps=8),
+        _wp(GOAL_A, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
+        _wp(GOAL_A, (0, 0, HOVER), max_steps=30),
+        _hold(GOAL_A, (0, 0, HOVER)),
+    ],
     "drawer_open": _fixture((0, -DRAWER_TRAVEL, 0), (0, DRAWER_APPROACH_DY, 0)),
     "drawer_close": _fixture((0, DRAWER_CLOSE_TRAVEL, 0), (0, DRAWER_APPROACH_DY, 0)),
     "slider_left": _fixture((-SLIDER_TRAVEL, 0, 0)),
@@ -239,7 +251,7 @@ def _task_table():
         if name.startswith("rotate_"):
             p, k, s = "rotate", K_ROTATE, (-1.0 if name.endswith("right") else 1.0)
         elif name.startswith("push_") and name != "push_into_drawer":
-            p, k, s = "push", K_PUSH, (1.0 if name.endswith("right") else -1.0)
+            p, k, s = "push_drag", K_PUSH, (1.0 if name.endswith("right") else -1.0)
         elif name.startswith("lift_"):
             p, k = "lift", K_LIFT
         elif name == "move_slider_left":
@@ -288,6 +300,7 @@ class ExpertState:
     """Per-episode expert memory.
 
     Attributes:
+      program: [] int32 index into PROGRAM_NAMES.
       phase: [] int32 waypoint index in the task's program.
       t_phase: [] int32 steps spent in the current phase.
       block: [] int32 the block the task works on (0 red, 1 blue, 2 pink).
@@ -297,6 +310,7 @@ class ExpertState:
       goal_noise: [3] per-episode offset added to the approach goals.
     """
 
+    program: jax.Array
     phase: jax.Array
     t_phase: jax.Array
     block: jax.Array
@@ -402,17 +416,27 @@ def expert_init(
     )
     carry = place_goal.at[2].set(CARRY_Z)
     is_push = kind == K_PUSH
-    goal_a = jnp.where(is_push, push_start, place_goal)
-    goal_b = jnp.where(is_push, push_end, carry)
+    program = jnp.asarray(TASK_PROGRAM)[task_id]
+    if config.push_style == "side":
+        goal_a = jnp.where(is_push, push_start, place_goal)
+        goal_b = jnp.where(is_push, push_end, carry)
+        program = jnp.where(is_push, PROGRAM_NAMES.index("push_side"), program)
+    elif config.push_style == "drag":
+        drag_end = b_pos + jnp.stack([sign * PUSH_TRAVEL, 0.0, 0.0])
+        goal_a = jnp.where(is_push, drag_end, place_goal)
+        goal_b = carry
+    else:
+        raise ValueError(f"push_style must be 'drag' or 'side', got {config.push_style!r}")
 
     refs = jnp.stack([tcp0, b_pos, b_pos, goal_a, goal_b, handle0])
     yaws = jnp.stack([yaw0, yaw_grasp, yaw_place, yaw_fixture])
     k_wait, k_goal = jax.random.split(key)
     extra_wait = jax.random.randint(k_wait, (N_WAYPOINTS,), 0, config.timing_jitter + 1)
     goal_noise = config.goal_jitter * jax.random.normal(k_goal, (3,)) * jnp.array([1.0, 1.0, 0.0])
-    uses_lift = jnp.asarray(TASK_PROGRAM)[task_id] == PROGRAM_NAMES.index("place")
+    uses_lift = program == PROGRAM_NAMES.index("place")
     phase0 = jnp.where(uses_lift & held[block] & (kind != K_UNSTACK), CARRY_PHASE, 0)
     return ExpertState(
+        program=program.astype(jnp.int32),
         phase=jnp.asarray(phase0, jnp.int32),
         t_phase=jnp.int32(0),
         block=block,
@@ -432,7 +456,7 @@ def expert_act(
 ) -> tuple[jax.Array, ExpertState]:
     """One expert action [7] (cartesian_rel) and the updated expert memory."""
     es = expert_state
-    prog = jnp.asarray(TASK_PROGRAM)[jnp.asarray(task_id, jnp.int32)]
+    prog = es.program
     ref_t, off_t, yaw_t, grip_t, speed_t, tol_t, min_t, max_t = (jnp.asarray(t) for t in _TABLES)
     w = es.phase
     refs = es.refs.at[BLOCK].set(env_state.info.block_pos[es.block])
@@ -463,11 +487,11 @@ def placing(task_id: jax.Array, expert_state: ExpertState) -> jax.Array:
     """[] bool: the expert is past the grasp and lift of a lift-then-place program (place_in_slider,
     place_in_drawer, stack_block, push_into_drawer, unstack_block): take the success rule's
     `start_info` at the first step this is true for the tasks whose rule starts from a held block."""
-    prog = jnp.asarray(TASK_PROGRAM)[jnp.asarray(task_id, jnp.int32)]
-    return (prog == PROGRAM_NAMES.index("place")) & (expert_state.phase >= CARRY_PHASE)
+    del task_id
+    return (expert_state.program == PROGRAM_NAMES.index("place")) & (expert_state.phase >= CARRY_PHASE)
 
 
 def done(task_id: jax.Array, expert_state: ExpertState) -> jax.Array:
     """[] bool: the expert reached its program's final (holding) waypoint."""
-    prog = jnp.asarray(TASK_PROGRAM)[jnp.asarray(task_id, jnp.int32)]
-    return expert_state.phase >= jnp.asarray(_N_STEPS)[prog] - 1
+    del task_id
+    return expert_state.phase >= jnp.asarray(_N_STEPS)[expert_state.program] - 1

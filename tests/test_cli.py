@@ -14,8 +14,10 @@ def run(*args):
 def test_train_rejects_unknown_stage_and_scene():
     out = run("train.py", "--stage", "fly")
     assert out.returncode == 2 and "unknown stage" in out.stderr
-    out = run("train.py", "--stage", "value")
+    out = run("train.py", "--stage", "ppo")
     assert out.returncode == 2 and "not implemented yet" in out.stderr
+    out = run("train.py", "--stage", "value", "--data", "/no/such/dataset")
+    assert out.returncode == 2 and "/no/such/dataset" in out.stderr
     out = run("train.py", "--env", "ABX", "--num-envs", "1", "--steps", "1")
     assert out.returncode == 2 and "subset" in out.stderr
 

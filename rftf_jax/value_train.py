@@ -1,0 +1,191 @@
+"""Training the value model from temporal feedback (`python train.py --stage value`).
+
+The value model is the policy's architecture with value tokens and a value head in place of the action
+tokens and head (`models.init_value_from_policy`), conditioned on the instruction embedding. It learns
+from windows of frames of successful demonstrations, in time order, with the temporal ranking loss
+(`rftf_jax.value`); actions are never read (the dataset is opened with `allow_actions=False`).
+Defaults follow the paper: 32 windows a step (its 4 x 8), learning rate 1e-5, one epoch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from rftf_jax import checkpoint, data, models, value
+from rftf_jax.tasks import instructions
+
+
+@dataclasses.dataclass(frozen=True)
+class ValueTrainConfig:
+    """Attributes:
+    windows: windows (episodes) per optimiser step (paper: 4 x 8 = 32).
+    window: frames per window, sampled in time order.
+    lr: Adam learning rate (paper: 1e-5).
+    epochs: passes over the training episodes (paper: 1, the first epoch's model is kept).
+    steps_per_epoch: optimiser steps per epoch; None = training episodes / windows (at least 1).
+    seed: PRNG seed (model init when no --init, sampling).
+    model: the architecture (must match the base policy's when starting from it).
+    """
+
+    windows: int = 32
+    window: int = 8
+    lr: float = 1e-5
+    epochs: int = 1
+    steps_per_epoch: int | None = None
+    seed: int = 0
+    model: models.ModelConfig = models.ModelConfig()
+
+
+def _inputs(batch: dict, table: jax.Array) -> models.PolicyInput:
+    """Window batch (B windows of n frames) -> single-frame model inputs for the B*n frames."""
+    b, n = batch["valid"].shape
+    instr = jnp.repeat(table[batch["phrasing"]], n, axis=0)
+    flat = lambda x: x.reshape(b * n, 1, x.shape[-1])
+    return models.PolicyInput(
+        instr, flat(batch["robot_obs"]), flat(batch["scene_obs"]), flat(batch["layout"])
+    )
+
+
+def make_train_step(cfg: ValueTrainConfig, tx: optax.GradientTransformation, table: jax.Array):
+    """(params, opt_state, batch) -> (params, opt_state, metrics), jitted."""
+
+    def loss_fn(params, batch):
+        b, n = batch["valid"].shape
+        v = models.value_apply(params, _inputs(batch, table), cfg.model).reshape(b, n)
+        loss = value.batched_temporal_ranking_loss(v, batch["valid"])
+        correct, count = jax.vmap(value.ordering_accuracy)(v, batch["valid"])
+        return loss, {"loss": loss, "accuracy": correct.sum() / jnp.maximum(count.sum(), 1)}
+
+    @jax.jit
+    def step(params, opt_state, batch):
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    return step
+
+
+def make_episode_scorer(cfg: ValueTrainConfig, table: jax.Array, max_frames: int):
+    """(params, episode dict, phrasing) -> values [L+1] for one whole episode, padded to `max_frames`
+    so that one compilation serves every episode."""
+
+    @jax.jit
+    def score(params, robot_obs, scene_obs, layout, phrasing):
+        instr = jnp.broadcast_to(table[phrasing], (max_frames, table.shape[1]))
+        x = models.PolicyInput(instr, robot_obs[:, None], scene_obs[:, None], layout[:, None])
+        return models.value_apply(params, x, cfg.model)
+
+    def run(params, ep: dict, phrasing: int) -> np.ndarray:
+        n = ep["robot_obs"].shape[0]
+        pad = lambda x: np.concatenate([x, np.repeat(x[-1:], max_frames - n, axis=0)])[:max_frames]
+        v = score(params, pad(ep["robot_obs"]), pad(ep["scene_obs"]), pad(ep["layout"]), phrasing)
+        return np.asarray(v)[:n]
+
+    return run
+
+
+def evaluate_ordering(params, ds: data.Dataset, split: str, scorer) -> dict:
+    """Ordering accuracy over all frame pairs of each successful episode of `split` (the later frame
+    should score higher), pooled over episodes, and the mean per-episode Spearman correlation between
+    value and time."""
+    correct = count = 0
+    rhos = []
+    for i in ds.split_indices(split, successful_only=True):
+        ep = ds.episode(int(i), with_actions=False)
+        v = scorer(params, ep, int(ds.phrasing_ids[i]))
+        valid = np.ones(v.shape[0], bool)
+        c, k = value.ordering_accuracy(jnp.asarray(v), jnp.asarray(valid))
+        correct, count = correct + int(c), count + int(k)
+        rhos.append(float(value.spearman_time_correlation(jnp.asarray(v), jnp.asarray(valid))))
+    return {
+        "ordering_accuracy": correct / max(count, 1),
+        "spearman": float(np.mean(rhos)) if rhos else float("nan"),
+        "episodes": len(rhos),
+    }
+
+
+def train_value(
+    cfg: ValueTrainConfig,
+    data_path: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    init_params: dict | None = None,
+    progress: bool = True,
+) -> dict:
+    """Trains (or resumes) the value model; checkpoints after every epoch into `out_dir`.
+
+    Args:
+      init_params: base policy parameters to start the encoders and backbone from; None starts from
+        a freshly initialised policy (until the behaviour-cloning stage exists).
+    Returns:
+      Summary with per-epoch validation metrics (also written to out_dir/metrics.jsonl).
+    """
+    ds = data.Dataset.open(data_path, allow_actions=False)
+    train_eps = ds.split_indices("train", successful_only=True)
+    if len(train_eps) == 0:
+        raise ValueError(f"dataset {data_path} has no successful training episodes")
+    steps_per_epoch = cfg.steps_per_epoch or max(1, len(train_eps) // cfg.windows)
+    total = steps_per_epoch * cfg.epochs
+    table = jnp.asarray(instructions.embedding_table())
+    tx = optax.adam(cfg.lr)
+    key = jax.random.PRNGKey(cfg.seed)
+    k_pol, k_val = jax.random.split(key)
+    base = init_params if init_params is not None else models.init_policy(k_pol, cfg.model)
+    params = models.init_value_from_policy(k_val, base, cfg.model)
+    state = checkpoint.TrainState(params=params, opt_state=tx.init(params), step=jnp.int32(0), key=key)
+    # Everything that shapes the run, except how long it lasts: more epochs may be asked for on resume.
+    run_config = {"stage": "value", "data": str(data_path), **dataclasses.asdict(cfg)}
+    run_config.pop("epochs")
+    out_dir = Path(out_dir)
+    if checkpoint.latest_step(out_dir) is not None:
+        state = checkpoint.restore(out_dir, state, config=run_config)
+        if progress:
+            print(f"resuming from step {int(state.step)} in {out_dir}")
+    step_fn = make_train_step(cfg, tx, table)
+    max_frames = int(ds.lengths.max()) + 1
+    scorer = make_episode_scorer(cfg, table, max_frames)
+    history = []
+    t0 = time.perf_counter()
+    start = int(state.step)
+    sampler = data.WindowSampler(
+        ds, "train", cfg.window, batch_size=cfg.windows, with_actions=False, seed=cfg.seed * 1_000_003 + start
+    )
+    params, opt_state = state.params, state.opt_state
+    for step in range(start, total):
+        params, opt_state, metrics = step_fn(params, opt_state, sampler.sample())
+        if progress and (step % 10 == 0 or step == total - 1):
+            rate = (step + 1 - start) / (time.perf_counter() - t0)
+            print(
+                f"\rstep {step + 1}/{total}  loss {float(metrics['loss']):.4f}  acc "
+                f"{float(metrics['accuracy']):.3f}  {rate:.1f} steps/s  "
+                f"eta {(total - step - 1) / rate:.0f} s",
+                end="",
+                flush=True,
+            )
+        if (step + 1) % steps_per_epoch == 0:
+            epoch = (step + 1) // steps_per_epoch
+            val = evaluate_ordering(params, ds, "val", scorer)
+            row = {"epoch": epoch, "step": step + 1, "train_loss": float(metrics["loss"]), **val}
+            history.append(row)
+            with open(out_dir.parent / f"{out_dir.name}.metrics.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
+            state = checkpoint.TrainState(params, opt_state, jnp.int32(step + 1), key)
+            checkpoint.save(out_dir, step + 1, state, run_config)
+            if progress:
+                print(f"\n epoch {epoch}: val ordering accuracy {val['ordering_accuracy']:.3f}, "
+                      f"spearman {val['spearman']:.3f} ({val['episodes']} episodes)")  # fmt: skip
+    return {
+        "steps": total,
+        "epochs": history,
+        "checkpoint": str(out_dir),
+        "opened_fields": sorted(ds.opened_fields),
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }

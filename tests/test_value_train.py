@@ -1,0 +1,79 @@
+"""The value-model stage on a tiny synthetic dataset: it learns to order frames, never reads actions,
+checkpoints and resumes."""
+
+import numpy as np
+import pytest
+
+from rftf_jax import checkpoint, data, models, value_train
+from rftf_jax.tasks import instructions
+
+
+def synthetic_dataset(path, episodes=24, seed=0):
+    """Episodes in which the tcp drifts along +x over time from a random start (what a value model
+    can learn to read as progress); actions are garbage on purpose (they must not be read)."""
+    rng = np.random.default_rng(seed)
+    train_ids, counts = instructions.phrasing_index("train")
+    with data.DatasetWriter(path, val_fraction=0.25, split_seed=0) as w:
+        for i in range(episodes):
+            length = int(rng.integers(20, 40))
+            task = i % 4
+            robot = np.tile(rng.normal(0, 0.1, 15).astype(np.float32), (length + 1, 1))
+            robot[:, 0] = rng.uniform(-0.2, 0.0) + 0.01 * np.arange(length + 1)
+            scene = np.tile(rng.normal(0, 0.1, 24).astype(np.float32), (length + 1, 1))
+            layout = np.tile(rng.normal(0, 0.1, 12).astype(np.float32), (length + 1, 1))
+            w.add_episode(
+                robot_obs=robot,
+                scene_obs=scene,
+                layout=layout,
+                actions=rng.uniform(-1, 1, (length, 7)).astype(np.float32),
+                scene="A",
+                task=task,
+                phrasing=int(train_ids[task, i % counts[task]]),
+                success=True,
+                seed=i,
+            )
+    return path
+
+
+CFG = value_train.ValueTrainConfig(
+    windows=8, window=8, lr=3e-3, epochs=2, steps_per_epoch=150, model=models.ModelConfig.tiny()
+)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("value")
+    ds_path = synthetic_dataset(root / "demos")
+    out = value_train.train_value(CFG, ds_path, root / "ckpt", progress=False)
+    return out, root, ds_path
+
+
+def test_learns_to_order_frames(trained):
+    out, _, _ = trained
+    first, last = out["epochs"][0], out["epochs"][-1]
+    assert last["ordering_accuracy"] > 0.9, out["epochs"]
+    assert last["spearman"] > 0.8
+    assert last["episodes"] >= 4 and first["step"] == 150
+
+
+def test_never_reads_actions(trained):
+    out, _, _ = trained
+    assert "actions" not in out["opened_fields"]
+
+
+def test_checkpoints_and_resumes(trained):
+    out, root, ds_path = trained
+    assert checkpoint.latest_step(root / "ckpt") == 300
+    # asking for 3 epochs resumes from step 300 and runs one more epoch only
+    more = value_train.train_value(
+        value_train.ValueTrainConfig(**{**CFG.__dict__, "epochs": 3}), ds_path, root / "ckpt", progress=False
+    )
+    assert [e["epoch"] for e in more["epochs"]] == [3]
+    assert checkpoint.latest_step(root / "ckpt") == 450
+    with pytest.raises(ValueError, match="lr"):
+        value_train.train_value(
+            value_train.ValueTrainConfig(**{**CFG.__dict__, "lr": 1e-5}),
+            ds_path,
+            root / "ckpt",
+            progress=False,
+        )

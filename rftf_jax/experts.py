@@ -81,7 +81,9 @@ OPEN, CLOSE = 1.0, -1.0
 
 CARRY_Z = 0.63  # tcp height while carrying a block (its bottom clears every block top)
 LIFT_UP = 0.12  # lift height above the block's start
-HOVER = 0.08  # approach height above a grasp or press point
+HOVER = 0.08  # approach height above a press point or handle
+BLOCK_HOVER = 0.08  # approach height above a block
+SPEED_RAMP = 0.1  # per step: the speed cap grows by this from 0 at each phase start (smooth accelerations)
 PUSH_GAP = 0.025  # gap between the pads and the block face before a push
 PUSH_TRAVEL = 0.15
 DRAWER_TRAVEL = 0.2
@@ -105,6 +107,9 @@ class ExpertConfig:
         (closed fingers beside the block push it; the arm's reach limits this near x = 0.33).
       slider_side: "free" (the side the door leaves open) or "symbolic" (CALVIN's effect) for
         place_in_slider.
+      servo_gain: proportional gain of the position servo (`servo_action`'s `gain`): full speed until
+        0.02 / gain m from the goal, then a geometric approach. Gain 1 (reach the goal in one step)
+        makes the arm chatter by 2 cm near the edge of its reach (x > 0.25 on the table); 0.4 settles.
       env_config: the env's EnvConfig (action scales).
     """
 
@@ -113,6 +118,7 @@ class ExpertConfig:
     goal_jitter: float = 0.0
     slider_side: str = "free"
     push_style: str = "drag"
+    servo_gain: float = 0.4
     env_config: EnvConfig = EnvConfig()
 
 
@@ -129,18 +135,22 @@ def _hold(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN):
 
 
 _GRASP_BLOCK = [
-    _wp(BLOCK, (0, 0, HOVER), tol=0.01, max_steps=60),
-    _wp(BLOCK, (0, 0, 0), speed=0.6, tol=0.006, max_steps=30),
-    _wp(BLOCK0, (0, 0, 0), grip=CLOSE, min_steps=12, max_steps=12, tol=1.0),
+    _wp(BLOCK, (0, 0, BLOCK_HOVER), tol=0.01, max_steps=60),
+    _wp(BLOCK, (0, 0, 0), speed=0.5, tol=0.006, min_steps=4, max_steps=30),
+    _wp(BLOCK0, (0, 0, 0), grip=CLOSE, min_steps=15, max_steps=15, tol=1.0),
 ]
-_LIFT = [*_GRASP_BLOCK, _wp(BLOCK0, (0, 0, LIFT_UP), grip=CLOSE, speed=0.6, max_steps=40)]
+_LIFT = [
+    *_GRASP_BLOCK,
+    _wp(BLOCK0, (0, 0, 0.03), grip=CLOSE, speed=0.25, max_steps=20),
+    _wp(BLOCK0, (0, 0, LIFT_UP), grip=CLOSE, speed=0.5, max_steps=40),
+]
 CARRY_PHASE = len(_LIFT)  # first waypoint after the lift: where a held-block start begins
 
 
 def _place(release_dz):
     return [
         *_LIFT,
-        _wp(GOAL_B, yaw=PLACE, grip=CLOSE, speed=0.8, tol=0.015, max_steps=80),
+        _wp(GOAL_B, yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.015, max_steps=90),
         _wp(GOAL_A, (0, 0, release_dz), yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.006, max_steps=40),
         _wp(GOAL_A, (0, 0, release_dz), yaw=PLACE, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
         _wp(GOAL_A, (0, 0, 0.1), yaw=PLACE, grip=OPEN, max_steps=30),
@@ -465,8 +475,8 @@ def expert_act(
     goal = refs[ref_t[prog, w]] + off_t[prog, w] + noise
     yaw = es.yaws[yaw_t[prog, w]]
     grip = grip_t[prog, w]
-    action = servo_action(env_state, goal, yaw, grip, config.env_config)
-    speed = speed_t[prog, w]
+    action = servo_action(env_state, goal, yaw, grip, config.env_config, gain=config.servo_gain)
+    speed = jnp.minimum(speed_t[prog, w], SPEED_RAMP * (es.t_phase + 1).astype(jnp.float32))
     action = action.at[:3].set(jnp.clip(action[:3], -speed, speed))
     if config.action_noise > 0:
         eps = config.action_noise * jax.random.normal(key, (6,))

@@ -234,6 +234,10 @@ class PlaytableEnv:
         if impl not in ("jax", "warp"):
             raise ValueError(f"impl must be 'jax' or 'warp', got {impl!r}")
         self.impl = impl
+        if impl == "jax":
+            from rftf_jax.envs import mjx_patches
+
+            mjx_patches.install()
         if impl == "warp":
             import warp
 

@@ -41,16 +41,26 @@ def main(argv: list[str] | None = None) -> int:
         for state, tasks in chains.eval_sequences(1000)[: args.show_chains]:
             print(state, "->", ", ".join(tasks))
         return 0
+    if not args.expert and args.checkpoint is None:
+        p.error("choose --expert or --checkpoint")
     if args.checkpoint is not None:
         if not os.path.isdir(args.checkpoint):
             p.error(f"checkpoint directory not found: {args.checkpoint}")
-        p.error("evaluating a policy checkpoint needs the behaviour-cloning stage, which is not built yet")
-    if not args.expert:
-        p.error("choose --expert or --checkpoint")
-    try:
-        from rftf_jax import experts
-    except ImportError as err:
-        p.error(f"the scripted experts are not available yet ({err})")
+        from rftf_jax import bc
+
+        try:
+            init, act = bc.greedy_policy(*bc.load_policy(args.checkpoint))
+        except (FileNotFoundError, ValueError, KeyError) as err:
+            p.error(f"cannot load a policy from {args.checkpoint}: {err}")
+    else:
+        try:
+            from rftf_jax import experts
+        except ImportError as err:
+            p.error(f"the scripted experts are not available yet ({err})")
+        init = experts.expert_init
+
+        def act(key, task_id, phrasing_id, state, carry):
+            return experts.expert_act(key, task_id, state, carry)
 
     import jax
 
@@ -58,11 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     from rftf_jax.envs import make_env
 
     env = make_env(args.env, impl=args.impl)
-
-    def act(key, task_id, phrasing_id, state, carry):
-        return experts.expert_act(key, task_id, state, carry)
-
-    run = evaluate.make_evaluator(env, experts.expert_init, act, max_steps=args.max_steps)
+    run = evaluate.make_evaluator(env, init, act, max_steps=args.max_steps)
     setups = evaluate.eval_setups(args.num_sequences, args.env)
     per_seed = {}
     for seed in args.seeds:
@@ -76,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     mean = {k: float(np.mean([r[k] for r in per_seed.values()])) for k in keys}
     std = {k: float(np.std([r[k] for r in per_seed.values()])) for k in keys}
     result = {
-        "policy": "expert",
+        "policy": "expert" if args.expert else args.checkpoint,
         "scene": args.env,
         "num_sequences": args.num_sequences,
         "max_steps": args.max_steps,

@@ -3,6 +3,7 @@
 Stages land one by one (see the issues); what exists now:
   scenes  build the four scenes, run a short scripted motion in a batch that mixes them, print a summary.
   demos   run the scripted experts in batched episodes and write a demonstration dataset (--out).
+  bc      behaviour-clone the base policy on a dataset's successful episodes (--data), checkpoints in --out.
   value   train the value model on a dataset's successful episodes (--data), checkpoints in --out.
 """
 
@@ -11,8 +12,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-STAGES = ("scenes", "demos", "value")
-PLANNED = ("bc", "ppo", "all")
+STAGES = ("scenes", "demos", "bc", "value")
+PLANNED = ("ppo", "all")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,7 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=16, help="demos: envs per compiled rollout")
     parser.add_argument("--horizon", type=int, default=360, help="demos: step limit of an episode")
     parser.add_argument("--overwrite", action="store_true", help="demos: replace an existing dataset")
-    parser.add_argument("--data", default=None, help="value: the demonstration dataset directory")
+    parser.add_argument("--data", default=None, help="bc, value: the demonstration dataset directory")
+    parser.add_argument("--steps-bc", type=int, default=None, help="bc: optimiser steps (preset's default)")
     parser.add_argument("--init", default=None, help="value: base policy checkpoint (not available yet)")
     parser.add_argument(
         "--preset", default="paper", choices=("paper", "tiny"), help="value: model/training size"
@@ -45,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
         return _demos(parser, args)
     if args.stage == "value":
         return _value(parser, args)
+    if args.stage == "bc":
+        return _bc(parser, args)
 
     from rftf_jax.envs import demo
 
@@ -83,6 +87,30 @@ def _demos(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     try:
         summary = demos.generate(cfg, out, experts.expert_init, act, overwrite=args.overwrite)
     except (ValueError, FileExistsError) as err:
+        parser.error(str(err))
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _bc(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    import dataclasses
+    import json
+
+    from rftf_jax import bc, data, models
+
+    if args.data is None:
+        parser.error("--data <dataset directory> is required for --stage bc")
+    cfg = bc.BCConfig(seed=args.seed)
+    if args.preset == "tiny":
+        cfg = bc.BCConfig(
+            batch=64, lr=1e-3, steps=300, save_every=100, seed=args.seed, model=models.ModelConfig.tiny()
+        )
+    if args.steps_bc:
+        cfg = dataclasses.replace(cfg, steps=args.steps_bc)
+    out = args.out or f"runs/bc/{args.env}"
+    try:
+        summary = bc.train_bc(cfg, args.data, out)
+    except (FileNotFoundError, data.DatasetFormatError, ValueError) as err:
         parser.error(str(err))
     print(json.dumps(summary, indent=2))
     return 0

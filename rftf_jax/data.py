@@ -788,7 +788,18 @@ def _gather_obs(dataset: Dataset, rows: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
-class WindowSampler:
+class _Sampler:
+    """What the samplers share: a numpy generator that a training loop may restart per step."""
+
+    _rng: np.random.Generator
+
+    def reseed(self, *entropy: int) -> None:
+        """Restarts the sampler's generator from `entropy` (e.g. (seed, step)), so a resumed run draws
+        exactly the batches an uninterrupted one would."""
+        self._rng = np.random.default_rng([int(e) for e in entropy])
+
+
+class WindowSampler(_Sampler):
     """Batches of ``window`` frames of one episode each, in time order, for the value model.
 
     Each batch row picks an episode uniformly from ``split`` (successful episodes only by default), then
@@ -865,7 +876,7 @@ class WindowSampler:
             yield self.sample()
 
 
-class ChunkSampler:
+class ChunkSampler(_Sampler):
     """Behaviour-cloning batches: the ``history`` frames up to step t and the action a_t taken at t.
 
     Steps (episode, t), t in 0..L-1, are drawn uniformly over all steps of ``split`` (so long episodes

@@ -79,7 +79,8 @@ TCP0, BLOCK, BLOCK0, GOAL_A, GOAL_B, HANDLE0 = range(6)
 YAW0, GRASP, PLACE, FIXTURE = range(4)
 OPEN, CLOSE = 1.0, -1.0
 
-CARRY_Z = 0.63  # tcp height while carrying a block (its bottom clears every block top)
+CARRY_Z = 0.6  # tcp height while carrying a block (its bottom clears every block top)
+CARRY_SPEED = 0.3  # x 0.02 m a step: faster carries shake a block out of the pads along its long axis
 LIFT_UP = 0.12  # lift height above the block's start
 HOVER = 0.08  # approach height above a press point or handle
 BLOCK_HOVER = 0.08  # approach height above a block
@@ -150,7 +151,7 @@ CARRY_PHASE = len(_LIFT)  # first waypoint after the lift: where a held-block st
 def _place(release_dz):
     return [
         *_LIFT,
-        _wp(GOAL_B, yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.015, max_steps=90),
+        _wp(GOAL_B, yaw=PLACE, grip=CLOSE, speed=CARRY_SPEED, tol=0.015, max_steps=120),
         _wp(GOAL_A, (0, 0, release_dz), yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.006, max_steps=40),
         _wp(GOAL_A, (0, 0, release_dz), yaw=PLACE, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
         _wp(GOAL_A, (0, 0, 0.1), yaw=PLACE, grip=OPEN, max_steps=30),
@@ -168,18 +169,19 @@ def _push(grip=CLOSE):
     ]
 
 
-def _fixture(move, approach=(0.0, 0.0, 0.0)):
-    """Grasp a handle at HANDLE0 (+ approach offset), move it by `move`, let go, back off upwards."""
+def _fixture(move, approach=(0.0, 0.0, 0.0), retreat=(0.0, 0.0, HOVER)):
+    """Grasp a handle at HANDLE0 (+ approach offset), move it by `move`, let go, back off by `retreat`."""
     ax, ay, az = approach
     mx, my, mz = move
+    rx, ry, rz = retreat
     return [
         _wp(HANDLE0, (ax, ay, az + HOVER), yaw=FIXTURE, max_steps=70),
         _wp(HANDLE0, (ax, ay, az), yaw=FIXTURE, speed=0.6, tol=0.006, max_steps=30),
         _wp(HANDLE0, (0, 0, 0), yaw=FIXTURE, grip=CLOSE, tol=1.0, min_steps=10, max_steps=10),
         _wp(HANDLE0, (mx, my, mz), yaw=FIXTURE, grip=CLOSE, speed=0.5, tol=0.01, max_steps=60),
-        _wp(HANDLE0, (mx, my, mz), yaw=FIXTURE, grip=OPEN, tol=1.0, min_steps=8, max_steps=8),
-        _wp(HANDLE0, (mx, my, mz + HOVER), yaw=FIXTURE, max_steps=30),
-        _hold(HANDLE0, (mx, my, mz + HOVER), yaw=FIXTURE),
+        _wp(HANDLE0, (mx, my, mz), yaw=FIXTURE, grip=OPEN, tol=1.0, min_steps=12, max_steps=12),
+        _wp(HANDLE0, (mx + rx, my + ry, mz + rz), yaw=FIXTURE, max_steps=30),
+        _hold(HANDLE0, (mx + rx, my + ry, mz + rz), yaw=FIXTURE),
     ]
 
 
@@ -211,8 +213,9 @@ PROGRAMS: dict[str, list] = {
     "drawer_close": _fixture((0, DRAWER_CLOSE_TRAVEL, 0), (0, DRAWER_APPROACH_DY, 0)),
     "slider_left": _fixture((-SLIDER_TRAVEL, 0, 0)),
     "slider_right": _fixture((SLIDER_TRAVEL, 0, 0)),
-    "switch_up": _fixture((0, 0, SWITCH_TRAVEL)),
-    "switch_down": _fixture((0, 0, -SWITCH_TRAVEL)),
+    # the open pads straddle the switch handle in x; backing off towards the robot keeps them off it
+    "switch_up": _fixture((0, 0, SWITCH_TRAVEL), retreat=(0, -0.06, 0)),
+    "switch_down": _fixture((0, 0, -SWITCH_TRAVEL), retreat=(0, -0.06, 0)),
     "button": [
         _wp(HANDLE0, (0, 0, HOVER), yaw=YAW0, grip=CLOSE, max_steps=60),
         _wp(HANDLE0, (0, 0, _BUTTON_PRESS_DZ), yaw=YAW0, grip=CLOSE, tol=0.004, min_steps=8, max_steps=20),

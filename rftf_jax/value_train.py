@@ -156,10 +156,15 @@ def train_value(
     t0 = time.perf_counter()
     start = int(state.step)
     sampler = data.WindowSampler(
-        ds, "train", cfg.window, batch_size=cfg.windows, with_actions=False, seed=cfg.seed * 1_000_003 + start
+        ds,
+        "train",
+        cfg.window,
+        batch_size=cfg.windows,
+        with_actions=False,
     )
     params, opt_state = state.params, state.opt_state
     for step in range(start, total):
+        sampler.reseed(cfg.seed, step)
         params, opt_state, metrics = step_fn(params, opt_state, sampler.sample())
         if progress and (step % 10 == 0 or step == total - 1):
             rate = (step + 1 - start) / (time.perf_counter() - t0)

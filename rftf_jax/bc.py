@@ -1,0 +1,165 @@
+"""Behaviour cloning of the base policy (`python train.py --stage bc`).
+
+The loss is the negative log-likelihood of the demonstrated action under the policy's own action
+distribution, with the arm's 1000-bin discretisation (`distributions.action_log_prob`), so the
+probabilities PPO later ratios are exactly the ones BC fitted. Batches are windows of `history` frames
+ending at a step of a successful training episode, and that step's action.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from rftf_jax import checkpoint, data, distributions, models
+from rftf_jax.tasks import instructions
+
+
+@dataclasses.dataclass(frozen=True)
+class BCConfig:
+    """Attributes:
+    batch: steps per optimiser update.
+    lr: AdamW learning rate; weight_decay its decay.
+    steps: optimiser steps in all (a resumed run continues up to this count).
+    save_every: checkpoint interval (steps); the last step is always saved.
+    seed: PRNG seed.
+    model: the architecture (its `history` sets the observation window).
+    """
+
+    batch: int = 256
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    steps: int = 20_000
+    save_every: int = 1000
+    seed: int = 0
+    model: models.ModelConfig = models.ModelConfig()
+
+
+def policy_inputs(batch: dict, table: jax.Array) -> models.PolicyInput:
+    """ChunkSampler batch -> PolicyInput ([B, 384], [B, H, d])."""
+    return models.PolicyInput(
+        table[batch["phrasing"]], batch["robot_obs"], batch["scene_obs"], batch["layout"]
+    )
+
+
+def make_train_step(cfg: BCConfig, tx: optax.GradientTransformation, table: jax.Array):
+    """(params, opt_state, batch) -> (params, opt_state, metrics), jitted."""
+
+    def loss_fn(params, batch):
+        mean, log_std, logit = models.policy_apply(params, policy_inputs(batch, table), cfg.model)
+        logp = distributions.action_log_prob(mean, log_std, logit, batch["action"])
+        return -logp.mean(), {
+            "nll": -logp.mean(),
+            "mean_abs_err": jnp.abs(mean - batch["action"][:, :6]).mean(),
+        }
+
+    @jax.jit
+    def step(params, opt_state, batch):
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    return step
+
+
+def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
+    """Trains (or resumes, from the latest checkpoint in `out_dir`) the base policy.
+
+    Returns a summary (last metrics, steps, checkpoint path); metrics also go to
+    `<out_dir>.metrics.jsonl` at every checkpoint.
+    """
+    ds = data.Dataset.open(data_path)
+    table = jnp.asarray(instructions.embedding_table())
+    tx = optax.adamw(cfg.lr, weight_decay=cfg.weight_decay)
+    key = jax.random.PRNGKey(cfg.seed)
+    params = models.init_policy(key, cfg.model)
+    state = checkpoint.TrainState(params=params, opt_state=tx.init(params), step=jnp.int32(0), key=key)
+    run_config = {"stage": "bc", "data": str(data_path), **dataclasses.asdict(cfg)}
+    run_config.pop("steps")  # a resumed run may be asked to go further
+    out_dir = Path(out_dir)
+    if checkpoint.latest_step(out_dir) is not None:
+        state = checkpoint.restore(out_dir, state, config=run_config)
+        if progress:
+            print(f"resuming from step {int(state.step)} in {out_dir}")
+    start = int(state.step)
+    sampler = data.ChunkSampler(
+        ds,
+        "train",
+        cfg.model.history,
+        batch_size=cfg.batch,
+    )
+    step_fn = make_train_step(cfg, tx, table)
+    params, opt_state = state.params, state.opt_state
+    metrics = {}
+    t0 = time.perf_counter()
+    for step in range(start, cfg.steps):
+        sampler.reseed(cfg.seed, step)
+        params, opt_state, metrics = step_fn(params, opt_state, sampler.sample())
+        done = step + 1
+        if progress and (step % 20 == 0 or done == cfg.steps):
+            rate = (done - start) / (time.perf_counter() - t0)
+            print(
+                f"\rstep {done}/{cfg.steps}  nll {float(metrics['nll']):.3f}  {rate:.1f} steps/s  "
+                f"eta {(cfg.steps - done) / rate:.0f} s",
+                end="",
+                flush=True,
+            )
+        if done % cfg.save_every == 0 or done == cfg.steps:
+            checkpoint.save(
+                out_dir, done, checkpoint.TrainState(params, opt_state, jnp.int32(done), key), run_config
+            )
+            with open(out_dir.parent / f"{out_dir.name}.metrics.jsonl", "a") as f:
+                f.write(json.dumps({"step": done, **{k: float(v) for k, v in metrics.items()}}) + "\n")
+    if progress:
+        print()
+    return {
+        "steps": cfg.steps,
+        "resumed_from": start,
+        "metrics": {k: float(v) for k, v in metrics.items()},
+        "checkpoint": str(out_dir),
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def load_policy(directory, step: int | None = None) -> tuple[dict, models.ModelConfig]:
+    """(params, model config) of a BC checkpoint; clear errors for a missing or foreign directory."""
+    saved = checkpoint.load_config(directory)
+    if saved.get("stage") != "bc":
+        raise ValueError(f"{directory} is not a behaviour-cloning checkpoint (stage {saved.get('stage')!r})")
+    fields = {f.name for f in dataclasses.fields(models.ModelConfig)}
+    mcfg = models.ModelConfig(**{k: (tuple(v) if isinstance(v, list) else v)
+                                 for k, v in saved["model"].items() if k in fields})  # fmt: skip
+    cfg = BCConfig(**{k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(BCConfig)}
+                      and k != "model"}, model=mcfg)  # fmt: skip
+    tx = optax.adamw(cfg.lr, weight_decay=cfg.weight_decay)
+    params = models.init_policy(jax.random.PRNGKey(0), mcfg)
+    target = checkpoint.TrainState(params, tx.init(params), jnp.int32(0), jax.random.PRNGKey(0))
+    return checkpoint.restore(directory, target, step=step).params, mcfg
+
+
+def greedy_policy(params: dict, mcfg: models.ModelConfig):
+    """The (init, act) pair of `rftf_jax.rollout` for a single-frame (history 1) policy acting greedily."""
+    if mcfg.history != 1:
+        raise ValueError("greedy_policy needs a history-1 policy (longer histories need a frame buffer)")
+    table = jnp.asarray(instructions.embedding_table())
+
+    def init(key, task_id, state):
+        return ()
+
+    def act(key, task_id, phrasing_id, state, carry):
+        x = models.PolicyInput.single_frame(
+            table[phrasing_id][None],
+            state.obs.robot_obs[None],
+            state.obs.scene_obs[None],
+            state.obs.layout[None],
+        )
+        mean, _, logit = models.policy_apply(params, x, mcfg)
+        return distributions.deterministic_action(mean, logit)[0], carry
+
+    return init, act

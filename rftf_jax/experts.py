@@ -87,6 +87,7 @@ BLOCK_HOVER = 0.08  # approach height above a block
 SPEED_RAMP = 0.1  # per step: the speed cap grows by this from 0 at each phase start (smooth accelerations)
 PUSH_GAP = 0.025  # gap between the pads and the block face before a push
 PUSH_TRAVEL = 0.15
+INTO_Y = -0.31  # push_into_drawer pushes the block to this y, past the table's front edge (-0.21)
 DRAWER_TRAVEL = 0.2
 DRAWER_CLOSE_TRAVEL = 0.18
 SLIDER_TRAVEL = 0.2
@@ -290,7 +291,7 @@ def _task_table():
         elif name == "unstack_block":
             p, k = "place", K_UNSTACK
         elif name == "push_into_drawer":
-            p, k = "place", K_INTO
+            p, k = "push_side", K_INTO
         else:  # pragma: no cover
             raise AssertionError(name)
         prog.append(PROGRAM_NAMES.index(p))
@@ -428,7 +429,19 @@ def expert_init(
         drawer_goal,
     )
     carry = place_goal.at[2].set(CARRY_Z)
+    # push_into_drawer: closed fingers push the block from behind over the table's front edge, towards
+    # a point above the drawer (x kept inside the drawer's width).
+    into_target = jnp.stack([jnp.clip(b_pos[0], drawer_handle[0] - 0.05, drawer_handle[0] + 0.05), INTO_Y])
+    d_xy = into_target - b_pos[:2]
+    into_len = jnp.linalg.norm(d_xy)
+    d_xy = d_xy / (into_len + 1e-9)
+    u = jnp.stack([jnp.cos(b_yaw), jnp.sin(b_yaw)])
+    ext_d = jnp.abs(b_half[0] * (d_xy @ u)) + jnp.abs(b_half[1] * (d_xy[0] * -u[1] + d_xy[1] * u[0]))
+    into_start = jnp.concatenate([b_pos[:2] - d_xy * (ext_d + PUSH_GAP), b_pos[2:] - 0.005])
+    into_end = into_start + jnp.concatenate([d_xy * into_len, jnp.zeros(1)])
+
     is_push = kind == K_PUSH
+    is_into = kind == K_INTO
     program = jnp.asarray(TASK_PROGRAM)[task_id]
     if config.push_style == "side":
         goal_a = jnp.where(is_push, push_start, place_goal)
@@ -440,6 +453,8 @@ def expert_init(
         goal_b = carry
     else:
         raise ValueError(f"push_style must be 'drag' or 'side', got {config.push_style!r}")
+    goal_a = jnp.where(is_into, into_start, goal_a)
+    goal_b = jnp.where(is_into, into_end, goal_b)
 
     refs = jnp.stack([tcp0, b_pos, b_pos, goal_a, goal_b, handle0])
     yaws = jnp.stack([yaw0, yaw_grasp, yaw_place, yaw_fixture])

@@ -1,0 +1,194 @@
+"""RFTF fine-tuning: one whole iteration (rollout, value scoring, shaped rewards, advantages, PPO
+epochs) as one compiled step, `train_iteration(state) -> (state, metrics)`.
+
+Inside the jit: sample (scene, CALVIN initial state, applicable task, fine-tuning phrasing) for every
+env; roll the stochastic policy out (`rollout.episode`, `lax.scan`, up to `horizon` steps, ending at
+success); score every visited state with the value model; normalise values per episode, shape rewards
+and take RFTF advantages (`rewards.episode_advantages`, a reverse `lax.scan`); then PPO epochs over
+shuffled minibatches with loss = clipped surrogate + kl_coef * KL to the frozen base policy. Only the
+action tokens and head learn: gradients of the other groups are zeroed by the optimiser
+(`models.freeze_optimizer`). The Python loop outside only logs, adapts kl_coef and checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from rftf_jax import distributions, models, ppo, rewards, rollout
+from rftf_jax.envs.playtable import PlaytableEnv
+from rftf_jax.tasks import instructions, symbolic
+
+
+@dataclasses.dataclass(frozen=True)
+class FinetuneConfig:
+    """Attributes (paper defaults where the paper gives them):
+    num_envs: episodes per iteration.
+    horizon: step limit of an episode (CALVIN: 360).
+    gamma, lam: discount and trace parameter of the shaped-reward sum.
+    eta_success, eta_failure: advantage scales (paper: 0.25, 1).
+    clip_eps: PPO clip range (0.2).
+    lr: Adam learning rate of the action head (paper: 1e-7).
+    epochs, minibatches: PPO passes over an iteration's steps and minibatches per pass.
+    kl_coef, kl_target: initial KL coefficient and the adaptive target.
+    dense: shaped rewards (True) or the sparse ablation (rewards 0, A = eta * I).
+    """
+
+    num_envs: int = 64
+    horizon: int = 360
+    gamma: float = 0.99
+    lam: float = 0.95
+    eta_success: float = 0.25
+    eta_failure: float = 1.0
+    clip_eps: float = 0.2
+    lr: float = 1e-7
+    epochs: int = 2
+    minibatches: int = 4
+    kl_coef: float = 0.1
+    kl_target: float = 0.01
+    dense: bool = True
+
+
+@struct.dataclass
+class FinetuneState:
+    """Attributes:
+    params: the policy being fine-tuned; ref_params: the frozen base policy; value_params: the value
+    model; opt_state: optimiser state (action group only); kl_coef: [] current KL coefficient;
+    key: PRNG key; iteration: [] int32."""
+
+    params: dict
+    ref_params: dict
+    value_params: dict
+    opt_state: optax.OptState
+    kl_coef: jax.Array
+    key: jax.Array
+    iteration: jax.Array
+
+
+def make_optimizer(cfg: FinetuneConfig, params: dict) -> optax.GradientTransformation:
+    return models.freeze_optimizer(optax.adam(cfg.lr), params, ("action",))
+
+
+def init_state(cfg: FinetuneConfig, policy_params: dict, value_params: dict, key: jax.Array) -> FinetuneState:
+    tx = make_optimizer(cfg, policy_params)
+    return FinetuneState(
+        params=policy_params,
+        ref_params=jax.tree.map(jnp.copy, policy_params),
+        value_params=value_params,
+        opt_state=tx.init(policy_params),
+        kl_coef=jnp.float32(cfg.kl_coef),
+        key=key,
+        iteration=jnp.int32(0),
+    )
+
+
+def _frames(obs_fields, phrasing, table):
+    """[B, T, d] fields + [B] phrasings -> single-frame PolicyInput of B*T frames."""
+    b, t = obs_fields[0].shape[:2]
+    instr = jnp.repeat(table[phrasing], t, axis=0)
+    flat = [x.reshape(b * t, 1, x.shape[-1]) for x in obs_fields]
+    return models.PolicyInput(instr, *flat)
+
+
+def make_train_iteration(env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.ModelConfig, scene_ids):
+    """The compiled iteration for one env, config and model: (FinetuneState) -> (FinetuneState, metrics).
+
+    scene_ids: the global scene ids to fine-tune in (e.g. [3] for D, [0, 1, 2] for ABC).
+    """
+    table = jnp.asarray(instructions.embedding_table())
+    phr_ids, phr_counts = (jnp.asarray(x) for x in instructions.phrasing_index("train"))
+    codes = jnp.asarray(symbolic.initial_state_codes())
+    applicable = jnp.asarray(symbolic.initial_applicability_table())
+    scene_ids = jnp.asarray(scene_ids, jnp.int32)
+    n_steps = cfg.num_envs * cfg.horizon
+    if n_steps % cfg.minibatches:
+        raise ValueError("num_envs * horizon must be divisible by minibatches")
+
+    def iteration(state: FinetuneState):
+        key, k_setup, k_scene, k_phr, k_roll, k_ppo = jax.random.split(state.key, 6)
+        idx, task = symbolic.sample_task_pairs(k_setup, cfg.num_envs, codes, applicable)
+        scenes = jax.random.choice(k_scene, scene_ids, (cfg.num_envs,))
+        phrasing = instructions.sample_phrasing_ids(k_phr, task, phr_ids, phr_counts)
+
+        def p_init(k, task_id, s):
+            return ()
+
+        def p_act(k, task_id, phrasing_id, s, carry):
+            x = models.PolicyInput.single_frame(
+                table[phrasing_id][None], s.obs.robot_obs[None], s.obs.scene_obs[None], s.obs.layout[None]
+            )
+            mean, log_std, logit = models.policy_apply(state.params, x, mcfg)
+            return distributions.sample_action(k, mean, log_std, logit)[0], carry
+
+        eps, _ = rollout.rollout(env, p_init, p_act, k_roll, scenes, codes[idx], task, phrasing, cfg.horizon)
+        obs_all = (eps.robot_obs, eps.scene_obs, eps.layout)  # [B, T+1, d]
+        values = models.value_apply(state.value_params, _frames(obs_all, phrasing, table), mcfg)
+        values = values.reshape(cfg.num_envs, cfg.horizon + 1)
+        adv, rew = jax.vmap(
+            lambda v, m, s: rewards.episode_advantages(
+                v, m, s, cfg.gamma, cfg.lam, cfg.eta_success, cfg.eta_failure, dense=cfg.dense
+            )
+        )(values, eps.valid, eps.success)
+        act_valid = eps.valid[:, :-1] & eps.valid[:, 1:]
+        obs_act = tuple(x[:, :-1] for x in obs_all)  # frames in which the actions were taken
+        x_all = _frames(obs_act, phrasing, table)
+        actions = eps.actions.reshape(n_steps, -1)
+
+        def logp_of(params, x, a):
+            mean, log_std, logit = models.policy_apply(params, x, mcfg)
+            return distributions.action_log_prob(mean, log_std, logit, a)
+
+        logp_old = jax.lax.stop_gradient(logp_of(state.params, x_all, actions))
+        logp_ref = jax.lax.stop_gradient(logp_of(state.ref_params, x_all, actions))
+        flat_adv, flat_valid = adv.reshape(n_steps), act_valid.reshape(n_steps)
+        tx = make_optimizer(cfg, state.params)
+
+        def loss_fn(params, mb):
+            x, a, lo, lr_, ad, m = mb
+            logp = logp_of(params, x, a)
+            surr, sm = ppo.clipped_surrogate(logp, lo, ad, m, cfg.clip_eps)
+            kl = ppo.kl_to_reference(logp, lr_, m)
+            return surr + state.kl_coef * kl, (kl, sm.clip_fraction)
+
+        def epoch(carry, k):
+            params, opt_state = carry
+            perm = jax.random.permutation(k, n_steps).reshape(cfg.minibatches, -1)
+
+            def minibatch(c, ix):
+                params, opt_state = c
+                take = lambda t: jax.tree.map(lambda y: y[ix], t)
+                mb = (take(x_all), actions[ix], logp_old[ix], logp_ref[ix], flat_adv[ix], flat_valid[ix])
+                (loss, (kl, clip)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
+                updates, opt_state = tx.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), (loss, kl, clip)
+
+            return jax.lax.scan(minibatch, (params, opt_state), perm)
+
+        (params, opt_state), (loss, kl, clip) = jax.lax.scan(
+            epoch, (state.params, state.opt_state), jax.random.split(k_ppo, cfg.epochs)
+        )
+        valid_states = eps.valid.sum()
+        metrics = {
+            "success_rate": eps.success.mean(),
+            "episode_length": eps.length.mean(),
+            "env_steps": eps.length.sum(),
+            "mean_value": (values * eps.valid).sum() / valid_states,
+            "mean_reward": (rew * act_valid).sum() / jnp.maximum(act_valid.sum(), 1),
+            "mean_advantage": (adv * act_valid).sum() / jnp.maximum(act_valid.sum(), 1),
+            "loss": loss[-1].mean(),
+            "kl": kl[-1].mean(),
+            "clip_fraction": clip[-1].mean(),
+        }
+        new = state.replace(params=params, opt_state=opt_state, key=key, iteration=state.iteration + 1)
+        return new, metrics
+
+    return jax.jit(iteration, donate_argnums=0)
+
+
+def adapt_kl(state: FinetuneState, kl: float, cfg: FinetuneConfig) -> FinetuneState:
+    """The Python loop's KL-coefficient update between iterations (`ppo.adapt_kl_coef`)."""
+    return state.replace(kl_coef=ppo.adapt_kl_coef(state.kl_coef, jnp.float32(kl), cfg.kl_target))

@@ -1,0 +1,57 @@
+"""The compiled RFTF iteration, tiny: it runs, compiles once, and changes only the action head."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rftf_jax import finetune, models
+from rftf_jax.envs import make_env
+
+MCFG = models.ModelConfig.tiny()
+CFG = finetune.FinetuneConfig(num_envs=2, horizon=6, lr=1e-2, epochs=2, minibatches=2)
+
+
+@pytest.fixture(scope="module")
+def run():
+    env = make_env("D")
+    step = finetune.make_train_iteration(env, CFG, MCFG, [3])
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    policy = models.init_policy(k1, MCFG)
+    value = models.init_value_from_policy(k2, policy, MCFG)
+    base = jax.tree.map(np.asarray, policy)
+    state = finetune.init_state(CFG, policy, value, k3)
+    history = []
+    for _ in range(3):
+        state, metrics = step(state)
+        history.append(jax.tree.map(float, metrics))
+        state = finetune.adapt_kl(state, history[-1]["kl"], CFG)
+    return step, state, base, history
+
+
+def test_iterations_run_and_report(run):
+    _, state, _, history = run
+    assert int(state.iteration) == 3
+    for m in history:
+        assert all(np.isfinite(v) for v in m.values()), m
+        assert 0.0 <= m["success_rate"] <= 1.0 and 1 <= m["episode_length"] <= CFG.horizon
+
+
+def test_compiles_once(run):
+    step, _, _, _ = run
+    assert step._cache_size() == 1
+
+
+def test_only_the_action_head_changes(run):
+    _, state, base, _ = run
+    for group in ("encoders", "backbone"):
+        for a, b in zip(jax.tree.leaves(state.params[group]), jax.tree.leaves(base[group]), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), b)
+    moved = [
+        float(jnp.abs(a - b).max())
+        for a, b in zip(jax.tree.leaves(state.params["action"]), jax.tree.leaves(base["action"]), strict=True)
+    ]
+    assert max(moved) > 0.0
+    # the reference (base) policy stays frozen
+    for a, b in zip(jax.tree.leaves(state.ref_params), jax.tree.leaves(base), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), b)

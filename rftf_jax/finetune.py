@@ -74,11 +74,13 @@ def make_optimizer(cfg: FinetuneConfig, params: dict) -> optax.GradientTransform
 
 
 def init_state(cfg: FinetuneConfig, policy_params: dict, value_params: dict, key: jax.Array) -> FinetuneState:
+    """A fresh state; copies its inputs, since the compiled iteration donates (consumes) the state."""
     tx = make_optimizer(cfg, policy_params)
+    copy = lambda t: jax.tree.map(jnp.copy, t)
     return FinetuneState(
-        params=policy_params,
-        ref_params=jax.tree.map(jnp.copy, policy_params),
-        value_params=value_params,
+        params=copy(policy_params),
+        ref_params=copy(policy_params),
+        value_params=copy(value_params),
         opt_state=tx.init(policy_params),
         kl_coef=jnp.float32(cfg.kl_coef),
         key=key,
@@ -192,3 +194,60 @@ def make_train_iteration(env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.Mo
 def adapt_kl(state: FinetuneState, kl: float, cfg: FinetuneConfig) -> FinetuneState:
     """The Python loop's KL-coefficient update between iterations (`ppo.adapt_kl_coef`)."""
     return state.replace(kl_coef=ppo.adapt_kl_coef(state.kl_coef, jnp.float32(kl), cfg.kl_target))
+
+
+def train_ppo(
+    env: PlaytableEnv,
+    cfg: FinetuneConfig,
+    mcfg: models.ModelConfig,
+    scene_ids,
+    policy_params: dict,
+    value_params: dict,
+    out_dir,
+    iterations: int,
+    seed: int = 0,
+    save_every: int = 1,
+    progress: bool = True,
+) -> list[dict]:
+    """The Python loop: iterate, log a line per iteration (episodes/s, success, KL, clip fraction, mean
+    value), adapt the KL coefficient, checkpoint (resuming from the latest checkpoint in `out_dir`).
+    Metrics also go to `<out_dir>.metrics.jsonl`. Returns the metrics of the iterations run now."""
+    import json
+    import time
+    from pathlib import Path
+
+    from rftf_jax import checkpoint
+
+    out_dir = Path(out_dir)
+    state = init_state(cfg, policy_params, value_params, jax.random.PRNGKey(seed))
+    run_config = {"stage": "ppo", "scenes": [int(s) for s in scene_ids], "seed": seed,
+                  **dataclasses.asdict(cfg), "model": dataclasses.asdict(mcfg)}  # fmt: skip
+    if checkpoint.latest_step(out_dir) is not None:
+        state = checkpoint.restore(out_dir, state, config=run_config)
+        if progress:
+            print(f"resuming from iteration {int(state.iteration)} in {out_dir}")
+    step = make_train_iteration(env, cfg, mcfg, scene_ids)
+    rows = []
+    t0 = time.perf_counter()
+    start = int(state.iteration)
+    for it in range(start, iterations):
+        t_it = time.perf_counter()
+        state, metrics = step(state)
+        m = {k: float(v) for k, v in metrics.items()}
+        state = adapt_kl(state, m["kl"], cfg)
+        m |= {"iteration": it + 1, "episodes": (it + 1) * cfg.num_envs, "kl_coef": float(state.kl_coef),
+              "iteration_s": time.perf_counter() - t_it}  # fmt: skip
+        rows.append(m)
+        with open(out_dir.parent / f"{out_dir.name}.metrics.jsonl", "a") as f:
+            f.write(json.dumps(m) + "\n")
+        if (it + 1) % save_every == 0 or it + 1 == iterations:
+            checkpoint.save(out_dir, it + 1, state, run_config)
+        if progress:
+            rate = (it + 1 - start) * cfg.num_envs / (time.perf_counter() - t0)
+            print(
+                f"iter {it + 1}/{iterations}  {rate:.1f} episodes/s  success {m['success_rate']:.2f}  "
+                f"kl {m['kl']:.4f} (coef {m['kl_coef']:.3g})  clip {m['clip_fraction']:.3f}  "
+                f"value {m['mean_value']:.3f}  eta {(iterations - it - 1) * cfg.num_envs / rate:.0f} s",
+                flush=True,
+            )
+    return rows

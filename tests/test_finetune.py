@@ -55,3 +55,17 @@ def test_only_the_action_head_changes(run):
     # the reference (base) policy stays frozen
     for a, b in zip(jax.tree.leaves(state.ref_params), jax.tree.leaves(base), strict=True):
         np.testing.assert_array_equal(np.asarray(a), b)
+
+
+def test_tiny_run_checkpoints_and_resumes_to_the_same_state(tmp_path):
+    env = make_env("D")
+    k1, k2 = jax.random.split(jax.random.PRNGKey(1))
+    policy = models.init_policy(k1, MCFG)
+    value = models.init_value_from_policy(k2, policy, MCFG)
+    args = (env, CFG, MCFG, [3], policy, value)
+    straight = finetune.train_ppo(*args, tmp_path / "a", iterations=2, progress=False)
+    finetune.train_ppo(*args, tmp_path / "b", iterations=1, progress=False)
+    resumed = finetune.train_ppo(*args, tmp_path / "b", iterations=2, progress=False)
+    assert [r["iteration"] for r in resumed] == [2]
+    for key in ("success_rate", "kl", "loss", "mean_value"):
+        assert resumed[0][key] == pytest.approx(straight[1][key], rel=1e-5, abs=1e-7), key

@@ -5,6 +5,8 @@ Stages land one by one (see the issues); what exists now:
   demos   run the scripted experts in batched episodes and write a demonstration dataset (--out).
   bc      behaviour-clone the base policy on a dataset's successful episodes (--data), checkpoints in --out.
   value   train the value model on a dataset's successful episodes (--data), checkpoints in --out.
+  ppo     RFTF fine-tuning of a BC policy (--init) with a value model (--value) in --env; --reward sparse
+          for the ablation.
 """
 
 from __future__ import annotations
@@ -12,8 +14,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-STAGES = ("scenes", "demos", "bc", "value")
-PLANNED = ("ppo", "all")
+STAGES = ("scenes", "demos", "bc", "value", "ppo")
+PLANNED = ("all",)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,7 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--overwrite", action="store_true", help="demos: replace an existing dataset")
     parser.add_argument("--data", default=None, help="bc, value: the demonstration dataset directory")
     parser.add_argument("--steps-bc", type=int, default=None, help="bc: optimiser steps (preset's default)")
-    parser.add_argument("--init", default=None, help="value: base policy checkpoint (not available yet)")
+    parser.add_argument("--init", default=None, help="value, ppo: base policy (BC) checkpoint")
+    parser.add_argument("--value", default=None, help="ppo: value-model checkpoint")
+    parser.add_argument("--reward", default="dense", choices=("dense", "sparse"), help="ppo: reward")
     parser.add_argument(
         "--preset", default="paper", choices=("paper", "tiny"), help="value: model/training size"
     )
@@ -49,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         return _value(parser, args)
     if args.stage == "bc":
         return _bc(parser, args)
+    if args.stage == "ppo":
+        return _ppo(parser, args)
 
     from rftf_jax.envs import demo
 
@@ -123,8 +129,6 @@ def _value(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
     if args.data is None:
         parser.error("--data <dataset directory> is required for --stage value")
-    if args.init is not None:
-        parser.error("--init needs a base-policy checkpoint from the behaviour-cloning stage, not built yet")
     cfg = value_train.ValueTrainConfig(seed=args.seed)
     if args.preset == "tiny":
         cfg = value_train.ValueTrainConfig(
@@ -132,10 +136,41 @@ def _value(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         )
     out = args.out or f"runs/value/{args.env}"
     try:
-        summary = value_train.train_value(cfg, args.data, out)
+        init = None
+        if args.init is not None:
+            from rftf_jax import bc
+
+            init, mcfg = bc.load_policy(args.init)
+            cfg = value_train.ValueTrainConfig(**{**cfg.__dict__, "model": mcfg})
+        summary = value_train.train_value(cfg, args.data, out, init_params=init)
     except (FileNotFoundError, data.DatasetFormatError, ValueError) as err:
         parser.error(str(err))
     print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from rftf_jax import bc, finetune, value_train
+    from rftf_jax.envs import PlaytableEnv, make_env, parse_scenes
+
+    if args.init is None or args.value is None:
+        parser.error("--stage ppo needs --init <BC checkpoint> and --value <value-model checkpoint>")
+    try:
+        scenes = parse_scenes(args.env)
+        policy, mcfg = bc.load_policy(args.init)
+        value, vcfg = value_train.load_value(args.value)
+    except (FileNotFoundError, ValueError) as err:
+        parser.error(str(err))
+    if mcfg != vcfg:
+        parser.error("the policy and value checkpoints were made with different model configs")
+    cfg = finetune.FinetuneConfig(dense=args.reward == "dense")
+    if args.preset == "tiny":
+        cfg = finetune.FinetuneConfig(num_envs=8, horizon=60, lr=1e-4, dense=args.reward == "dense")
+    iterations = max(1, -(-args.episodes // cfg.num_envs))
+    out = args.out or f"runs/ppo/{args.env}-{args.reward}"
+    env = make_env(scenes, impl=args.impl)
+    ids = [PlaytableEnv.scene_id(s) for s in scenes]
+    finetune.train_ppo(env, cfg, mcfg, ids, policy, value, out, iterations, seed=args.seed)
     return 0
 
 

@@ -194,3 +194,19 @@ def train_value(
         "opened_fields": sorted(ds.opened_fields),
         "wall_s": round(time.perf_counter() - t0, 1),
     }
+
+
+def load_value(directory, step: int | None = None) -> tuple[dict, models.ModelConfig]:
+    """(params, model config) of a value-model checkpoint; clear errors for a missing or foreign one."""
+    saved = checkpoint.load_config(directory)
+    if saved.get("stage") != "value":
+        raise ValueError(f"{directory} is not a value-model checkpoint (stage {saved.get('stage')!r})")
+    fields = {f.name for f in dataclasses.fields(models.ModelConfig)}
+    mcfg = models.ModelConfig(**{k: v for k, v in saved["model"].items() if k in fields})
+    cfg = ValueTrainConfig(lr=saved["lr"], model=mcfg)
+    base = models.init_policy(jax.random.PRNGKey(0), mcfg)
+    params = models.init_value_from_policy(jax.random.PRNGKey(0), base, mcfg)
+    target = checkpoint.TrainState(
+        params, optax.adam(cfg.lr).init(params), jnp.int32(0), jax.random.PRNGKey(0)
+    )
+    return checkpoint.restore(directory, target, step=step).params, mcfg

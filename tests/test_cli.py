@@ -14,8 +14,12 @@ def run(*args):
 def test_train_rejects_unknown_stage_and_scene():
     out = run("train.py", "--stage", "fly")
     assert out.returncode == 2 and "unknown stage" in out.stderr
-    out = run("train.py", "--stage", "ppo")
+    out = run("train.py", "--stage", "all")
     assert out.returncode == 2 and "not implemented yet" in out.stderr
+    out = run("train.py", "--stage", "ppo", "--env", "D")
+    assert out.returncode == 2 and "--init" in out.stderr
+    out = run("train.py", "--stage", "ppo", "--init", "/no/bc", "--value", "/no/value")
+    assert out.returncode == 2 and "/no/bc" in out.stderr
     out = run("train.py", "--stage", "value", "--data", "/no/such/dataset")
     assert out.returncode == 2 and "/no/such/dataset" in out.stderr
     out = run("train.py", "--env", "ABX", "--num-envs", "1", "--steps", "1")

@@ -128,13 +128,23 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
 
 
 def load_policy(directory, step: int | None = None) -> tuple[dict, models.ModelConfig]:
-    """(params, model config) of a BC checkpoint; clear errors for a missing or foreign directory."""
+    """(params, model config) of a policy checkpoint: behaviour cloning (`--stage bc`) or RFTF
+    fine-tuning (`--stage ppo`); clear errors for a missing or foreign directory."""
     saved = checkpoint.load_config(directory)
-    if saved.get("stage") != "bc":
-        raise ValueError(f"{directory} is not a behaviour-cloning checkpoint (stage {saved.get('stage')!r})")
+    if saved.get("stage") not in ("bc", "ppo"):
+        raise ValueError(f"{directory} is not a policy checkpoint (stage {saved.get('stage')!r})")
     fields = {f.name for f in dataclasses.fields(models.ModelConfig)}
     mcfg = models.ModelConfig(**{k: (tuple(v) if isinstance(v, list) else v)
                                  for k, v in saved["model"].items() if k in fields})  # fmt: skip
+    if saved["stage"] == "ppo":
+        from rftf_jax import finetune
+
+        ff = {f.name for f in dataclasses.fields(finetune.FinetuneConfig)}
+        fcfg = finetune.FinetuneConfig(**{k: v for k, v in saved.items() if k in ff})
+        policy = models.init_policy(jax.random.PRNGKey(0), mcfg)
+        value = models.init_value_from_policy(jax.random.PRNGKey(0), policy, mcfg)
+        target = finetune.init_state(fcfg, policy, value, jax.random.PRNGKey(0))
+        return checkpoint.restore(directory, target, step=step).params, mcfg
     cfg = BCConfig(**{k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(BCConfig)}
                       and k != "model"}, model=mcfg)  # fmt: skip
     tx = optax.adamw(cfg.lr, weight_decay=cfg.weight_decay)

@@ -69,3 +69,15 @@ def test_tiny_run_checkpoints_and_resumes_to_the_same_state(tmp_path):
     assert [r["iteration"] for r in resumed] == [2]
     for key in ("success_rate", "kl", "loss", "mean_value"):
         assert resumed[0][key] == pytest.approx(straight[1][key], rel=1e-5, abs=1e-7), key
+
+
+def test_a_finetuned_checkpoint_loads_as_a_policy(tmp_path):
+    from rftf_jax import bc
+
+    env = make_env("D")
+    k1, k2 = jax.random.split(jax.random.PRNGKey(2))
+    policy = models.init_policy(k1, MCFG)
+    value = models.init_value_from_policy(k2, policy, MCFG)
+    finetune.train_ppo(env, CFG, MCFG, [3], policy, value, tmp_path / "ft", iterations=1, progress=False)
+    params, mcfg = bc.load_policy(tmp_path / "ft")
+    assert mcfg == MCFG and set(params) == {"encoders", "backbone", "action"}

@@ -33,10 +33,11 @@ moment `placing(expert_state)` first turns true (the tests do). unstack_block an
 need a start that only other tasks reach (stack_block, place_in_drawer): chain them.
 
 Choices and differences from CALVIN's demonstrations:
-- push_into_drawer is done as pick-and-place into the open drawer (grasp, carry over the drawer,
-  release): its rule only asks that the block touched the table alone at the start and rests in the
-  drawer, untouched by the robot, at the end; a push over the table edge needs the block in the
-  drawer's x range and came out less reliable.
+- push_{color}_block_{left,right} default to a *drag* (`ExpertConfig.push_style="drag"`): grasp the
+  block, slide it 15 cm along x on the table, let go. The closed-finger side push ("side") needs the
+  tcp beside the block, beyond the arm's reach for blocks at x > 0.3 in scenes C/D.
+- push_into_drawer pushes the block from behind with open fingers held across the push direction
+  (a two-point pusher 8 cm wide) towards y = -0.31 over the open drawer, x kept in the drawer's width.
 - place_in_slider puts the block on the shelf side the door leaves free (`ExpertConfig.slider_side
   = "free"`: right when the slider is left, left when it is right). CALVIN's symbolic effect names the
   other side (slider=right -> block slider_right); "symbolic" follows that instead. Our door does not
@@ -160,13 +161,13 @@ def _place(release_dz):
     ]
 
 
-def _push(grip=CLOSE):
+def _push(grip=CLOSE, yaw=YAW0):
     return [
-        _wp(GOAL_A, (0, 0, HOVER), yaw=YAW0, grip=grip, max_steps=60),
-        _wp(GOAL_A, yaw=YAW0, grip=grip, speed=0.6, tol=0.006, max_steps=30),
-        _wp(GOAL_B, yaw=YAW0, grip=grip, speed=0.4, tol=0.008, max_steps=45),
-        _wp(GOAL_B, (0, 0, HOVER), yaw=YAW0, grip=grip, max_steps=30),
-        _hold(GOAL_B, (0, 0, HOVER), yaw=YAW0, grip=grip),
+        _wp(GOAL_A, (0, 0, HOVER), yaw=yaw, grip=grip, max_steps=60),
+        _wp(GOAL_A, yaw=yaw, grip=grip, speed=0.6, tol=0.006, max_steps=30),
+        _wp(GOAL_B, yaw=yaw, grip=grip, speed=0.4, tol=0.008, max_steps=60),
+        _wp(GOAL_B, (0, 0, HOVER), yaw=yaw, grip=grip, max_steps=30),
+        _hold(GOAL_B, (0, 0, HOVER), yaw=yaw, grip=grip),
     ]
 
 
@@ -201,6 +202,8 @@ PROGRAMS: dict[str, list] = {
         _hold(BLOCK0, (0, 0, 0.1), yaw=PLACE),
     ],
     "push_side": _push(),
+    # open fingers across the push direction: a two-point pusher 8 cm wide keeps the block straight
+    "push_wide": _push(OPEN, PLACE),
     "push_drag": [
         *_GRASP_BLOCK,
         _wp(BLOCK0, (0, 0, 0.006), grip=CLOSE, speed=0.5, tol=0.005, max_steps=10),
@@ -291,7 +294,7 @@ def _task_table():
         elif name == "unstack_block":
             p, k = "place", K_UNSTACK
         elif name == "push_into_drawer":
-            p, k = "push_side", K_INTO
+            p, k = "push_wide", K_INTO
         else:  # pragma: no cover
             raise AssertionError(name)
         prog.append(PROGRAM_NAMES.index(p))
@@ -387,15 +390,19 @@ def expert_init(
     b_yaw = yaw_b[block]
 
     # Yaws.
+    lay = env_state.obs.layout.reshape(4, 3)
     rot = sign * jnp.pi / 2
     yaw_grasp = jnp.where(kind == K_ROTATE, grasp_yaw(b_yaw, yaw0 - rot / 2), grasp_yaw(b_yaw, yaw0))
     yaw_grasp = jnp.where(held[block], yaw0, yaw_grasp)
     base = nearest_base[block]
+    into_dir = jnp.stack([jnp.clip(b_pos[0], lay[0, 0] - 0.05, lay[0, 0] + 0.05), INTO_Y]) - b_pos[:2]
+    yaw_across = grasp_yaw(jnp.arctan2(into_dir[1], into_dir[0]), yaw0)  # finger axis across the push
     yaw_place = jnp.select(
-        [kind == K_ROTATE, kind == K_STACK], [yaw_grasp + rot, grasp_yaw(yaw_b[base], yaw_grasp)], yaw_grasp
+        [kind == K_ROTATE, kind == K_STACK, kind == K_INTO],
+        [yaw_grasp + rot, grasp_yaw(yaw_b[base], yaw_grasp), yaw_across],
+        yaw_grasp,
     )
     handle_id = jnp.asarray(TASK_HANDLE)[task_id]
-    lay = env_state.obs.layout.reshape(4, 3)
     handle0 = lay[handle_id]
     yaw_fixture = jnp.where(handle_id == 0, grasp_yaw(0.0, yaw0), grasp_yaw(jnp.pi / 2, yaw0))
 

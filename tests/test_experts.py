@@ -1,0 +1,143 @@
+"""Scripted experts: one vmapped batch of 4 envs in scene D holds a different task per env (the task id
+is traced), and each expert must make its task's success rule true from a state where it applies.
+
+Compiled functions are shared through module-scoped fixtures; each control step of the batch costs
+about 0.1-0.2 s on a 2-core CPU (Warp), so every batch runs at most 250 steps.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rftf_jax import experts
+from rftf_jax.envs import make_env
+from rftf_jax.tasks import achieved, symbolic
+
+SCENE_D = 3
+BASE = dict(
+    led=0,
+    lightbulb=0,
+    slider="right",
+    drawer="closed",
+    red_block="table",
+    blue_block="table",
+    pink_block="slider_left",
+    grasped=0,
+)
+
+
+def init_codes(task: str) -> np.ndarray:
+    """A symbolic initial state (BASE with the few changes the task needs) in which `task` applies."""
+    state = dict(BASE)
+    if task == "turn_off_led":
+        state["led"] = 1
+    if task == "turn_off_lightbulb":
+        state["lightbulb"] = 1
+    if task == "move_slider_right":
+        state["slider"] = "left"
+    if task in ("close_drawer", "place_in_drawer", "push_into_drawer"):
+        state["drawer"] = "open"
+    if task == "push_into_drawer":
+        state["blue_block"] = "slider_right"
+    for c in ("red", "blue", "pink"):
+        if f"_{c}_" in task and not task.endswith("slider"):
+            state[f"{c}_block"] = "table"
+            if c == "pink":
+                state["blue_block"] = "slider_left"
+    # place_in_*, stack_block start from a held block: their episodes are lift-then-place
+    assert task in ("place_in_slider", "place_in_drawer", "stack_block") or symbolic.applicable(state, task)
+    return symbolic.encode_state(state)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env("D")
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(env.step))
+    init = jax.jit(jax.vmap(experts.expert_init))
+    act = jax.jit(jax.vmap(experts.expert_act))
+    rules = jax.jit(jax.vmap(achieved))
+    placing = jax.jit(jax.vmap(experts.placing))
+    return reset, step, init, act, rules, placing
+
+
+def _take_where(mask, old, new):
+    return jnp.where(mask.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
+
+
+def run_batch(fns, tasks, seed, n_steps):
+    """Runs the experts of `tasks` (one per env) for n_steps; returns (success at the end [B],
+    success at any step [B]). For lift-then-place tasks the rule's start is the state when the expert
+    first holds the lifted block (`experts.placing`)."""
+    reset, step, init, act, rules, placing = fns
+    b = len(tasks)
+    tid = jnp.asarray([symbolic.TASK_NAMES.index(t) for t in tasks], jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(seed), b)
+    state = reset(
+        keys, jnp.full(b, SCENE_D, jnp.int32), jnp.asarray(np.stack([init_codes(t) for t in tasks]))
+    )
+    rest = jnp.zeros((b, 7)).at[:, 6].set(1.0)
+    for _ in range(3):  # let the blocks settle
+        state = step(state, rest)
+    es = init(keys, tid, state)
+    start = state.info
+    started = np.zeros(b, bool)
+    ever = np.zeros(b, bool)
+    for _ in range(n_steps):
+        action, es = act(keys, tid, state, es)
+        state = step(state, action)
+        new = np.asarray(placing(tid, es)) & ~started
+        if new.any():
+            start = jax.tree.map(functools.partial(_take_where, jnp.asarray(new)), start, state.info)
+            started |= new
+        ok = np.asarray(rules(start, state.info))[np.arange(b), np.asarray(tid)]
+        ever |= ok
+    return ok, ever
+
+
+def test_tables_cover_every_task():
+    assert experts.TASK_PROGRAM.shape == (len(symbolic.TASK_NAMES),)
+    assert set(experts.TASK_PROGRAM.tolist()) <= set(range(len(experts.PROGRAM_NAMES)))
+
+
+def test_actions_are_valid_and_noise_is_optional(env, fns):
+    """Traced task ids across the batch, actions in [-1, 1]; with action noise the same call still
+    jits and differs from the noise-free action only in the 6 motion dims."""
+    reset, _, init, act, _, _ = fns
+    tid = jnp.asarray([0, 14, 25, 32], jnp.int32)  # rotate, open_drawer, place_in_slider, turn_on_led
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    codes = jnp.asarray(np.stack([init_codes(symbolic.TASK_NAMES[int(t)]) for t in tid]))
+    state = reset(keys, jnp.full(4, SCENE_D, jnp.int32), codes)
+    es = init(keys, tid, state)
+    a, es2 = act(keys, tid, state, es)
+    assert a.shape == (4, 7)
+    assert bool(jnp.all(jnp.abs(a) <= 1.0))
+    cfg = experts.ExpertConfig(action_noise=0.3, timing_jitter=3, goal_jitter=0.005)
+    noisy = jax.jit(
+        jax.vmap(lambda k, t, s: experts.expert_act(k, t, s, experts.expert_init(k, t, s, cfg), cfg))
+    )
+    an, _ = noisy(keys, tid, state)
+    assert bool(jnp.all(jnp.abs(an) <= 1.0))
+    np.testing.assert_array_equal(np.asarray(an[:, 6]), np.asarray(a[:, 6]))
+    assert float(jnp.abs(an[:, :6] - a[:, :6]).max()) > 0
+
+
+def test_fixture_tasks_and_lift(fns):
+    """Button, drawer, slider and a table lift, one per env of one batch."""
+    tasks = ["turn_on_led", "open_drawer", "move_slider_left", "lift_red_block_table"]
+    ok, _ = run_batch(fns, tasks, seed=0, n_steps=160)
+    assert ok.all(), dict(zip(tasks, ok.tolist(), strict=True))
+
+
+def test_block_tasks(fns):
+    """Rotate right and left, a lift from the shelf and closing the drawer, one per env."""
+    tasks = ["rotate_red_block_right", "rotate_pink_block_left", "lift_pink_block_slider", "close_drawer"]
+    ok, _ = run_batch(fns, tasks, seed=0, n_steps=220)
+    assert ok.all(), dict(zip(tasks, ok.tolist(), strict=True))

@@ -133,9 +133,7 @@ def load_policy(directory, step: int | None = None) -> tuple[dict, models.ModelC
     saved = checkpoint.load_config(directory)
     if saved.get("stage") not in ("bc", "ppo"):
         raise ValueError(f"{directory} is not a policy checkpoint (stage {saved.get('stage')!r})")
-    fields = {f.name for f in dataclasses.fields(models.ModelConfig)}
-    mcfg = models.ModelConfig(**{k: (tuple(v) if isinstance(v, list) else v)
-                                 for k, v in saved["model"].items() if k in fields})  # fmt: skip
+    mcfg = models.ModelConfig.from_dict(saved["model"])
     if saved["stage"] == "ppo":
         from rftf_jax import finetune
 

@@ -88,14 +88,6 @@ def init_state(cfg: FinetuneConfig, policy_params: dict, value_params: dict, key
     )
 
 
-def _frames(obs_fields, phrasing, table):
-    """[B, T, d] fields + [B] phrasings -> single-frame PolicyInput of B*T frames."""
-    b, t = obs_fields[0].shape[:2]
-    instr = jnp.repeat(table[phrasing], t, axis=0)
-    flat = [x.reshape(b * t, 1, x.shape[-1]) for x in obs_fields]
-    return models.PolicyInput(instr, *flat)
-
-
 def make_train_iteration(env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.ModelConfig, scene_ids):
     """The compiled iteration for one env, config and model: (FinetuneState) -> (FinetuneState, metrics).
 
@@ -128,7 +120,9 @@ def make_train_iteration(env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.Mo
 
         eps, _ = rollout.rollout(env, p_init, p_act, k_roll, scenes, codes[idx], task, phrasing, cfg.horizon)
         obs_all = (eps.robot_obs, eps.scene_obs, eps.layout)  # [B, T+1, d]
-        values = models.value_apply(state.value_params, _frames(obs_all, phrasing, table), mcfg)
+        values = models.value_apply(
+            state.value_params, models.PolicyInput.flatten_frames(table[phrasing], *obs_all), mcfg
+        )
         values = values.reshape(cfg.num_envs, cfg.horizon + 1)
         adv, rew = jax.vmap(
             lambda v, m, s: rewards.episode_advantages(
@@ -137,7 +131,7 @@ def make_train_iteration(env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.Mo
         )(values, eps.valid, eps.success)
         act_valid = eps.valid[:, :-1] & eps.valid[:, 1:]
         obs_act = tuple(x[:, :-1] for x in obs_all)  # frames in which the actions were taken
-        x_all = _frames(obs_act, phrasing, table)
+        x_all = models.PolicyInput.flatten_frames(table[phrasing], *obs_act)
         actions = eps.actions.reshape(n_steps, -1)
 
         def logp_of(params, x, a):

@@ -115,6 +115,13 @@ class ModelConfig:
             raise ValueError("need at least one action token and one value token")
 
     @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        """The config saved in a checkpoint's config.json (JSON lists back to tuples; unknown keys
+        dropped)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names})
+
+    @classmethod
     def tiny(cls, **overrides) -> ModelConfig:
         """A CPU-test size: width 32, 2 layers, 2 heads."""
         return cls(**{"width": 32, "num_layers": 2, "num_heads": 2, "mlp_ratio": 2, **overrides})
@@ -142,6 +149,14 @@ class PolicyInput:
     def single_frame(cls, instruction: Array, robot_obs: Array, scene_obs: Array, layout: Array):
         """From per-step arrays [B, 384], [B, 15], [B, 24], [B, 12] (adds H = 1)."""
         return cls(instruction, robot_obs[:, None], scene_obs[:, None], layout[:, None])
+
+    @classmethod
+    def flatten_frames(cls, instruction: Array, robot_obs: Array, scene_obs: Array, layout: Array):
+        """B sequences of T frames -> B*T single-frame inputs: instruction [B, 384] (repeated over each
+        sequence's frames), obs fields [B, T, d]."""
+        b, t = robot_obs.shape[:2]
+        flat = lambda x: x.reshape(b * t, 1, x.shape[-1])
+        return cls(jnp.repeat(instruction, t, axis=0), flat(robot_obs), flat(scene_obs), flat(layout))
 
     @property
     def batch_size(self) -> int:

@@ -45,22 +45,18 @@ class ValueTrainConfig:
     model: models.ModelConfig = models.ModelConfig()
 
 
-def _inputs(batch: dict, table: jax.Array) -> models.PolicyInput:
-    """Window batch (B windows of n frames) -> single-frame model inputs for the B*n frames."""
-    b, n = batch["valid"].shape
-    instr = jnp.repeat(table[batch["phrasing"]], n, axis=0)
-    flat = lambda x: x.reshape(b * n, 1, x.shape[-1])
-    return models.PolicyInput(
-        instr, flat(batch["robot_obs"]), flat(batch["scene_obs"]), flat(batch["layout"])
-    )
-
-
 def make_train_step(cfg: ValueTrainConfig, tx: optax.GradientTransformation, table: jax.Array):
     """(params, opt_state, batch) -> (params, opt_state, metrics), jitted."""
 
     def loss_fn(params, batch):
         b, n = batch["valid"].shape
-        v = models.value_apply(params, _inputs(batch, table), cfg.model).reshape(b, n)
+        v = models.value_apply(
+            params,
+            models.PolicyInput.flatten_frames(
+                table[batch["phrasing"]], batch["robot_obs"], batch["scene_obs"], batch["layout"]
+            ),
+            cfg.model,
+        ).reshape(b, n)
         loss = value.batched_temporal_ranking_loss(v, batch["valid"])
         correct, count = jax.vmap(value.ordering_accuracy)(v, batch["valid"])
         return loss, {"loss": loss, "accuracy": correct.sum() / jnp.maximum(count.sum(), 1)}
@@ -201,8 +197,7 @@ def load_value(directory, step: int | None = None) -> tuple[dict, models.ModelCo
     saved = checkpoint.load_config(directory)
     if saved.get("stage") != "value":
         raise ValueError(f"{directory} is not a value-model checkpoint (stage {saved.get('stage')!r})")
-    fields = {f.name for f in dataclasses.fields(models.ModelConfig)}
-    mcfg = models.ModelConfig(**{k: v for k, v in saved["model"].items() if k in fields})
+    mcfg = models.ModelConfig.from_dict(saved["model"])
     cfg = ValueTrainConfig(lr=saved["lr"], model=mcfg)
     base = models.init_policy(jax.random.PRNGKey(0), mcfg)
     params = models.init_value_from_policy(jax.random.PRNGKey(0), base, mcfg)

@@ -4,10 +4,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_env import INIT
+from test_rollout import press_init
 
 from rftf_jax import evaluate
 from rftf_jax.envs import make_env, scripted
-from rftf_jax.tasks import TASK_NAMES, encode_state
+from rftf_jax.tasks import TASK_NAMES
 
 
 def test_advance_by_hand():
@@ -40,10 +42,6 @@ def test_summary_by_hand():
 PERIOD, MAX_STEPS = 25, 40
 
 
-def press_init(key, task_id, state):
-    return state.obs.layout[6:9], state.target_euler[2]
-
-
 def periodic_press(key, task_id, phrasing_id, state, carry):
     """Presses the button in steps 10..19 of every 25 (absolute env steps): toggles the LED at about
     steps 13, 38, 63, 88, whatever the instruction."""
@@ -59,14 +57,10 @@ def completed():
         TASK_NAMES.index(t) for t in ("turn_on_led", "turn_off_led", "open_drawer", "close_drawer")
     )
     tasks = jnp.asarray([[on, off, on, op, cl], [op, cl, on, off, on], [on, on, off, off, on]], jnp.int32)
-    init = encode_state(
-        dict(led=0, lightbulb=0, slider="right", drawer="closed", red_block="table",
-             blue_block="slider_left", pink_block="slider_right", grasped=0)
-    )  # fmt: skip
     env = make_env("D")
     run = evaluate.make_evaluator(env, press_init, periodic_press, max_steps=MAX_STEPS)
     sc = jnp.full(3, 3, jnp.int32)
-    args = (sc, jnp.tile(jnp.asarray(init), (3, 1)), tasks)
+    args = (sc, jnp.tile(jnp.asarray(INIT), (3, 1)), tasks)
     first = np.asarray(run(jax.random.PRNGKey(0), *args))
     again = np.asarray(run(jax.random.PRNGKey(0), *args))
     return first, again, np.asarray(tasks)

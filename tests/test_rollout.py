@@ -4,24 +4,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_env import INIT
 
 from rftf_jax import rollout
 from rftf_jax.envs import make_env, scripted
-from rftf_jax.tasks import TASK_NAMES, encode_state
+from rftf_jax.tasks import TASK_NAMES
 
 HORIZON = 45
-INIT = encode_state(
-    dict(
-        led=0,
-        lightbulb=0,
-        slider="right",
-        drawer="closed",
-        red_block="table",
-        blue_block="slider_left",
-        pink_block="slider_right",
-        grasped=0,
-    )
-)
 
 
 def press_init(key, task_id, state):

@@ -30,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--show-chains", type=int, default=0, help="only print the first N chains and exit")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
+    from rftf_jax import jaxcache
+
+    jaxcache.enable()
 
     from rftf_jax.envs import layouts
 

@@ -1,21 +1,26 @@
 """rftf-jax command line: `python train.py --stage <stage> [--env ABC] ...`.
 
-Stages land one by one (see the issues); what exists now:
+  all     the whole protocol (demos -> bc -> value -> ppo in ABC and D, dense and sparse -> evaluation in
+          D) at --preset tiny (CPU, minutes) or paper (one GPU), into results/<preset>/ with summary.md;
+          finished steps are skipped on a rerun, interrupted ones resume.
   scenes  build the four scenes, run a short scripted motion in a batch that mixes them, print a summary.
   demos   run the scripted experts in batched episodes and write a demonstration dataset (--out).
   bc      behaviour-clone the base policy on a dataset's successful episodes (--data), checkpoints in --out.
   value   train the value model on a dataset's successful episodes (--data), checkpoints in --out.
   ppo     RFTF fine-tuning of a BC policy (--init) with a value model (--value) in --env; --reward sparse
           for the ablation.
+
+Without --data / --init / --value, the single stages read what `--stage all` (or the stages before) wrote
+under results/<preset>/: demos/ABC, bc, value.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-STAGES = ("scenes", "demos", "bc", "value", "ppo")
-PLANNED = ("all",)
+STAGES = ("all", "scenes", "demos", "bc", "value", "ppo")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,7 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=60, help="control steps (default: 60)")
     parser.add_argument("--impl", default=None, choices=("jax", "warp"), help="MJX implementation")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default=None, help="scenes: summary JSON; demos: dataset directory")
+    parser.add_argument(
+        "--out", default=None, help="scenes: summary JSON; demos: dataset directory; all: results directory"
+    )
     parser.add_argument("--episodes", type=int, default=64, help="demos: episodes to write")
     parser.add_argument("--batch", type=int, default=16, help="demos: envs per compiled rollout")
     parser.add_argument("--horizon", type=int, default=360, help="demos: step limit of an episode")
@@ -41,11 +48,37 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--preset", default="paper", choices=("paper", "tiny"), help="value: model/training size"
     )
+    parser.add_argument(
+        "--devices", default="1", help="ppo, all: devices to split the env batch over: N or 'all' (default 1)"
+    )
+    parser.add_argument("--coordinator", default=None, help="multi-host: HOST:PORT of process 0")
+    parser.add_argument("--num-processes", type=int, default=None, help="multi-host: process count")
+    parser.add_argument("--process-id", type=int, default=None, help="multi-host: this process's index")
+    parser.add_argument(
+        "--until", default=None, help="all: stop after this step (see results/<preset>/stages)"
+    )
     args = parser.parse_args(argv)
-    if args.stage in PLANNED:
-        parser.error(f"stage {args.stage!r} is not implemented yet (tracked in the issues)")
+    from rftf_jax import jaxcache, parallel
+
+    try:  # before any other JAX call
+        multi = parallel.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+    except ValueError as err:
+        parser.error(str(err))
+    jaxcache.enable()
     if args.stage not in STAGES:
         parser.error(f"unknown stage {args.stage!r}; choose one of {', '.join(STAGES)}")
+    try:
+        n = None if args.devices == "all" or multi is not None else int(args.devices)
+        args.mesh = None if n == 1 else parallel.make_mesh(n)
+    except ValueError as err:
+        parser.error(f"--devices: {err}")
+    results = Path("results") / args.preset
+    for flag, sub in (("data", "demos/ABC"), ("init", "bc"), ("value", "value")):
+        if getattr(args, flag) is None and (results / sub).exists():
+            setattr(args, flag, str(results / sub))
+
+    if args.stage == "all":
+        return _all(parser, args)
 
     if args.stage == "demos":
         return _demos(parser, args)
@@ -65,6 +98,18 @@ def main(argv: list[str] | None = None) -> int:
     demo.print_summary(summary)
     if args.out:
         demo.write_json(summary, args.out)
+    return 0
+
+
+def _all(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from rftf_jax import pipeline
+
+    try:
+        pipeline.run(
+            args.preset, out=args.out, seed=args.seed, impl=args.impl, until=args.until, mesh=args.mesh
+        )
+    except (pipeline.StageConfigError, ValueError) as err:
+        parser.error(str(err))
     return 0
 
 
@@ -102,15 +147,13 @@ def _bc(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     import dataclasses
     import json
 
-    from rftf_jax import bc, data, models
+    from rftf_jax import bc, data, pipeline
 
     if args.data is None:
-        parser.error("--data <dataset directory> is required for --stage bc")
-    cfg = bc.BCConfig(seed=args.seed)
-    if args.preset == "tiny":
-        cfg = bc.BCConfig(
-            batch=64, lr=1e-3, steps=300, save_every=100, seed=args.seed, model=models.ModelConfig.tiny()
+        parser.error(
+            f"--data <dataset directory> is required for --stage bc (none in results/{args.preset}/demos/ABC)"
         )
+    cfg = pipeline.get_preset(args.preset, args.seed).bc
     if args.steps_bc:
         cfg = dataclasses.replace(cfg, steps=args.steps_bc)
     out = args.out or f"runs/bc/{args.env}"
@@ -125,15 +168,14 @@ def _bc(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 def _value(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     import json
 
-    from rftf_jax import data, models, value_train
+    from rftf_jax import data, pipeline, value_train
 
     if args.data is None:
-        parser.error("--data <dataset directory> is required for --stage value")
-    cfg = value_train.ValueTrainConfig(seed=args.seed)
-    if args.preset == "tiny":
-        cfg = value_train.ValueTrainConfig(
-            windows=8, lr=1e-3, seed=args.seed, model=models.ModelConfig.tiny()
+        parser.error(
+            "--data <dataset directory> is required for --stage value "
+            f"(none in results/{args.preset}/demos/ABC)"
         )
+    cfg = pipeline.get_preset(args.preset, args.seed).value
     out = args.out or f"runs/value/{args.env}"
     try:
         init = None
@@ -150,11 +192,16 @@ def _value(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
 
 def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    from rftf_jax import bc, finetune, value_train
+    import dataclasses
+
+    from rftf_jax import bc, finetune, pipeline, value_train
     from rftf_jax.envs import PlaytableEnv, make_env, parse_scenes
 
     if args.init is None or args.value is None:
-        parser.error("--stage ppo needs --init <BC checkpoint> and --value <value-model checkpoint>")
+        parser.error(
+            "--stage ppo needs --init <BC checkpoint> and --value <value-model checkpoint> "
+            f"(none found in results/{args.preset}/bc, results/{args.preset}/value)"
+        )
     try:
         scenes = parse_scenes(args.env)
         policy, mcfg = bc.load_policy(args.init)
@@ -163,14 +210,17 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         parser.error(str(err))
     if mcfg != vcfg:
         parser.error("the policy and value checkpoints were made with different model configs")
-    cfg = finetune.FinetuneConfig(dense=args.reward == "dense")
-    if args.preset == "tiny":
-        cfg = finetune.FinetuneConfig(num_envs=8, horizon=60, lr=1e-4, dense=args.reward == "dense")
+    cfg = dataclasses.replace(pipeline.get_preset(args.preset, args.seed).ppo, dense=args.reward == "dense")
     iterations = max(1, -(-args.episodes // cfg.num_envs))
     out = args.out or f"runs/ppo/{args.env}-{args.reward}"
     env = make_env(scenes, impl=args.impl)
     ids = [PlaytableEnv.scene_id(s) for s in scenes]
-    finetune.train_ppo(env, cfg, mcfg, ids, policy, value, out, iterations, seed=args.seed)
+    try:
+        finetune.train_ppo(
+            env, cfg, mcfg, ids, policy, value, out, iterations, seed=args.seed, mesh=args.mesh
+        )
+    except ValueError as err:  # e.g. envs not divisible by the device count
+        parser.error(str(err))
     return 0
 
 

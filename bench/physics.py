@@ -17,6 +17,7 @@ import os
 import platform
 import time
 
+import benchlib  # noqa: F401  (puts the repo root on sys.path)
 import jax
 import jax.numpy as jnp
 import mujoco

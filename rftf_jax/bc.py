@@ -30,6 +30,8 @@ class BCConfig:
     save_every: checkpoint interval (steps); the last step is always saved.
     seed: PRNG seed.
     model: the architecture (its `history` sets the observation window).
+    demos_per_task: train on only the first this many successful training episodes of each task (the
+      demonstration budget); None uses them all.
     """
 
     batch: int = 256
@@ -39,6 +41,7 @@ class BCConfig:
     save_every: int = 1000
     seed: int = 0
     model: models.ModelConfig = models.ModelConfig()
+    demos_per_task: int | None = None
 
 
 def policy_inputs(batch: dict, table: jax.Array) -> models.PolicyInput:
@@ -88,12 +91,8 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
         if progress:
             print(f"resuming from step {int(state.step)} in {out_dir}")
     start = int(state.step)
-    sampler = data.ChunkSampler(
-        ds,
-        "train",
-        cfg.model.history,
-        batch_size=cfg.batch,
-    )
+    subset = None if cfg.demos_per_task is None else ds.first_per_task("train", cfg.demos_per_task)
+    sampler = data.ChunkSampler(ds, "train", cfg.model.history, batch_size=cfg.batch, episodes=subset)
     step_fn = make_train_step(cfg, tx, table)
     params, opt_state = state.params, state.opt_state
     metrics = {}

@@ -679,6 +679,20 @@ class Dataset:
             keep &= self.success
         return np.flatnonzero(keep)
 
+    def first_per_task(self, split: str, per_task: int, *, scenes=None) -> np.ndarray:
+        """int64 indices of the first ``per_task`` successful episodes of each task in ``split``
+        (optionally only those of scene ids ``scenes``): the demonstration budget of a BC run."""
+        if per_task < 1:
+            raise ValueError(f"per_task must be >= 1, got {per_task}")
+        eps = self.split_indices(split, successful_only=True)
+        if scenes is not None:
+            eps = eps[np.isin(self.scene_ids[eps], np.asarray(scenes))]
+        rank = np.zeros(eps.size, np.int64)
+        for t in np.unique(self.task_ids[eps]):
+            where = self.task_ids[eps] == t
+            rank[where] = np.arange(where.sum())
+        return eps[rank < per_task]
+
     # -- step data ----------------------------------------------------------------------------
 
     def field(self, name: str) -> np.ndarray:
@@ -898,13 +912,19 @@ class ChunkSampler(_Sampler):
         batch_size: int,
         successful_only: bool = True,
         seed: int = 0,
+        episodes: np.ndarray | None = None,
     ):
         if history < 1 or batch_size < 1:
             raise ValueError(f"history and batch_size must be >= 1, got {history}, {batch_size}")
         self.dataset = dataset
         self.history = int(history)
         self.batch_size = int(batch_size)
-        self.episodes = _eligible(dataset, split, successful_only)
+        if episodes is None:
+            self.episodes = _eligible(dataset, split, successful_only)
+        else:  # a chosen subset (e.g. `Dataset.first_per_task`)
+            self.episodes = np.asarray(episodes, np.int64)
+            if self.episodes.size == 0:
+                raise ValueError(f"{dataset.path}: the chosen episode subset is empty")
         self._cum_steps = np.cumsum(dataset.lengths[self.episodes].astype(np.int64))
         self._rng = np.random.default_rng(seed)
 

@@ -9,7 +9,9 @@ every new subtask. Instructions come from the evaluation phrasings only.
 
 from __future__ import annotations
 
+import functools
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -24,6 +26,9 @@ from rftf_jax.tasks import chains, instructions, rules, symbolic
 CHAIN_LENGTH = chains.CHAIN_LENGTH
 MAX_STEPS = 360
 
+# params -> (init, act): builds the policy pair from parameters inside a trace.
+PolicyFn = Callable[[Any], tuple[PolicyInit, PolicyAct]]
+
 
 @struct.dataclass
 class ChainState:
@@ -36,7 +41,9 @@ class ChainState:
       index: [] int32, the current subtask (== completed while the chain runs).
       start_info: the SceneInfo at which the current subtask began.
       steps: [] int32, steps spent on the current subtask.
-      done: [] bool, the chain has ended (a failure, or all 5 done).
+      done: [] bool, the chain has ended (a failure, or all `length` done).
+      length: [] int32, subtasks in this chain (5 in CALVIN; 1 for single-task evaluation; 0 for
+        padding, ended from the start).
     """
 
     env: EnvState
@@ -47,6 +54,7 @@ class ChainState:
     start_info: SceneInfo
     steps: jax.Array
     done: jax.Array
+    length: jax.Array
 
 
 def advance(index, steps, done, succeeded, max_steps: int, chain_length: int = CHAIN_LENGTH):
@@ -55,6 +63,8 @@ def advance(index, steps, done, succeeded, max_steps: int, chain_length: int = C
     Args:
       index: int32, current subtask; steps: int32, steps on it before this one; done: bool.
       succeeded: bool, the current subtask's rule fired after this step.
+      max_steps: steps allowed per subtask; chain_length: subtasks in the chain (int, or int32 per
+        chain).
     Returns:
       (index, steps, done, switched): switched is True where a new subtask begins.
     """
@@ -96,13 +106,31 @@ def summarize(completed: np.ndarray, tasks: np.ndarray) -> dict:
 def make_evaluator(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, max_steps: int = MAX_STEPS):
     """A jitted (key, scene_ids [N], init_codes [N, 8], tasks [N, 5]) -> completed [N] int32 that runs
     every chain to its end: at most 5 * max_steps control steps, in chunks of `max_steps` so progress can
-    be shown between compiled calls."""
+    be shown between compiled calls. The policy's parameters are compile-time constants here; to
+    evaluate several checkpoints with one compilation use `make_chain_evaluator`."""
+    run = make_chain_evaluator(env, lambda params: (init, act), max_steps)
+
+    def run_chains(key, scene_ids, codes, tasks, progress: bool = False, lengths=None, phrasings=None):
+        return run((), key, scene_ids, codes, tasks, progress, lengths, phrasings)
+
+    return run_chains
+
+
+def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int = MAX_STEPS):
+    """Like `make_evaluator`, with the parameters as an argument: policy_fn(params) -> (init, act) is
+    called inside the trace, so every checkpoint of one architecture shares one compilation.
+
+    Returns run(params, key, scene_ids [N], init_codes [N, 8], tasks [N, 5], progress=False) ->
+    completed [N] int32.
+    """
     eval_ids, eval_counts = (jnp.asarray(x) for x in instructions.phrasing_index("eval"))
 
-    def start(key, scene_id, codes, tasks):
+    def start(params, key, scene_id, codes, tasks, length, phrasings):
+        init, _ = policy_fn(params)
         k_reset, k_phr, k_init = jax.random.split(key, 3)
         s0 = env.reset(k_reset, scene_id, codes)
-        phrasings = instructions.sample_phrasing_ids(k_phr, tasks, eval_ids, eval_counts)
+        sampled = instructions.sample_phrasing_ids(k_phr, tasks, eval_ids, eval_counts)
+        phrasings = jnp.where(phrasings < 0, sampled, phrasings)
         return ChainState(
             env=s0,
             policy=init(k_init, tasks[0], s0),
@@ -111,17 +139,19 @@ def make_evaluator(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, max_step
             index=jnp.int32(0),
             start_info=s0.info,
             steps=jnp.int32(0),
-            done=jnp.bool_(False),
+            done=length <= 0,
+            length=length,
         )
 
-    def one_step(c: ChainState, key) -> ChainState:
+    def one_step(params, c: ChainState, key) -> ChainState:
+        init, act = policy_fn(params)
         k_act, k_init = jax.random.split(key)
         i = jnp.minimum(c.index, CHAIN_LENGTH - 1)
         task, phrasing = c.tasks[i], c.phrasings[i]
         action, pcarry = act(k_act, task, phrasing, c.env, c.policy)
         nxt = env.step(c.env, action)
         ok = rules.success(task, c.start_info, nxt.info)
-        index, steps, done, switched = advance(c.index, c.steps, c.done, ok, max_steps)
+        index, steps, done, switched = advance(c.index, c.steps, c.done, ok, max_steps, c.length)
         live = ~c.done
         new_env = where_state(live, nxt, c.env)
         next_task = c.tasks[jnp.minimum(index, CHAIN_LENGTH - 1)]
@@ -134,30 +164,59 @@ def make_evaluator(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, max_step
         )
 
     @jax.jit
-    def begin(key, scene_ids, codes, tasks):
-        keys = jax.random.split(key, scene_ids.shape[0])
-        return jax.vmap(start)(keys, scene_ids, codes, tasks)
+    def begin_with(params, key, scene_ids, codes, tasks, lengths, phrasings):
+        keys = key if key.ndim == 2 else jax.random.split(key, scene_ids.shape[0])
+        fn = jax.vmap(start, in_axes=(None, 0, 0, 0, 0, 0, 0))
+        return fn(params, keys, scene_ids, codes, tasks, lengths, phrasings)
 
     @jax.jit
-    def chunk(cs: ChainState, key) -> ChainState:
+    def begin(params, key, scene_ids, codes, tasks):
+        full = jnp.full(scene_ids.shape, CHAIN_LENGTH, jnp.int32)
+        return begin_with(params, key, scene_ids, codes, tasks, full, jnp.full(tasks.shape, -1, jnp.int32))
+
+    @functools.partial(jax.jit, donate_argnums=1)
+    def chunk(params, cs: ChainState, key) -> ChainState:
         def body(c, k):
             keys = jax.random.split(k, c.index.shape[0])
-            return jax.vmap(one_step)(c, keys), None
+            return jax.vmap(one_step, in_axes=(None, 0, 0))(params, c, keys), None
 
         cs, _ = jax.lax.scan(body, cs, jax.random.split(key, max_steps))
         return cs
 
-    def run(key, scene_ids, codes, tasks, progress: bool = False):
-        k0, key = jax.random.split(key)
-        cs = begin(k0, scene_ids, codes, tasks)
+    def run(params, key, scene_ids, codes, tasks, progress: bool = False, lengths=None, phrasings=None):
+        """key: one PRNG key, or [N, 2] keys, one per chain, for its reset and phrasings (several
+        seeds' replicas in one batch). lengths [N] (default 5) and phrasings [N, 5] (default: sampled
+        evaluation phrasings; -1 entries are sampled too) let single-task evaluation and padding share
+        the compilation."""
+        key = jnp.asarray(key)
+        if key.ndim == 2:
+            k0, key = key, jax.random.fold_in(key[0], 1)
+            lengths = jnp.full(scene_ids.shape, CHAIN_LENGTH, jnp.int32) if lengths is None else lengths
+        else:
+            k0, key = jax.random.split(key)
+        if lengths is None and phrasings is None:
+            cs = begin(params, k0, scene_ids, codes, tasks)
+        else:
+            lengths = jnp.full(scene_ids.shape, CHAIN_LENGTH, jnp.int32) if lengths is None else lengths
+            phrasings = jnp.full(tasks.shape, -1, jnp.int32) if phrasings is None else phrasings
+            cs = begin_with(
+                params,
+                k0,
+                scene_ids,
+                codes,
+                tasks,
+                jnp.asarray(lengths, jnp.int32),
+                jnp.asarray(phrasings, jnp.int32),
+            )
         t0 = time.perf_counter()
-        for n in range(CHAIN_LENGTH):
+        for n in range(int(jnp.max(cs.length))):
             key, k = jax.random.split(key)
-            cs = chunk(cs, k)
+            cs = chunk(params, cs, k)
             if progress:
                 done = int(jnp.sum(cs.done))
                 print(
-                    f"\r  steps {(n + 1) * max_steps}/{CHAIN_LENGTH * max_steps}  chains ended {done}/"
+                    f"\r  steps {(n + 1) * max_steps}/{int(jnp.max(cs.length)) * max_steps}  "
+                    f"chains ended {done}/"
                     f"{cs.done.shape[0]}  {time.perf_counter() - t0:.0f} s",
                     end="",
                     flush=True,
@@ -169,6 +228,60 @@ def make_evaluator(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, max_step
         return cs.index
 
     return run
+
+
+def task_setups(key: jax.Array, episodes_per_task: int, scene_ids, tasks=None, split: str = "eval"):
+    """Single-task evaluation setups: `episodes_per_task` episodes of every task that applies in some
+    CALVIN initial state (or of `tasks`), each from a random such state, in a random scene of
+    `scene_ids`, with a random phrasing of `split`.
+
+    Returns scene_ids [N], init_codes [N, 8], task_ids [N], phrasing_ids [N] (int32), N = tasks *
+    episodes_per_task, grouped by task.
+    """
+    table = np.asarray(symbolic.initial_applicability_table())
+    if tasks is None:
+        tasks = [t for t in range(symbolic.NUM_TASKS) if table[:, t].any()]
+    missing = [symbolic.TASK_NAMES[t] for t in tasks if not table[:, t].any()]
+    if missing:
+        raise ValueError(f"no CALVIN initial state admits {missing}")
+    codes = jnp.asarray(symbolic.initial_state_codes())
+    k_state, k_scene, k_phr = jax.random.split(key, 3)
+    task_ids = jnp.repeat(jnp.asarray(tasks, jnp.int32), episodes_per_task)
+    # a uniform applicable state per episode: Gumbel-argmax over that task's applicable rows
+    logits = jnp.where(jnp.asarray(table)[:, task_ids].T, 0.0, -jnp.inf)
+    state_idx = jax.random.categorical(k_state, logits, axis=-1)
+    scenes = jax.random.choice(k_scene, jnp.asarray(scene_ids, jnp.int32), (task_ids.shape[0],))
+    ids, counts = instructions.phrasing_index(split)
+    phrasing = instructions.sample_phrasing_ids(k_phr, task_ids, ids, counts)
+    return scenes.astype(jnp.int32), codes[state_idx], task_ids, phrasing
+
+
+def single_task_chains(scene_ids, codes, task_ids, phrasing_ids, pad_to: int | None = None):
+    """Single-task episodes as chains of length 1, so `make_chain_evaluator`'s compilation serves them:
+    completed >= 1 is success. Rows beyond the episodes (up to `pad_to`) are length-0 padding.
+
+    Returns (scene_ids [P], codes [P, 8], tasks [P, 5], lengths [P], phrasings [P, 5]), P = pad_to or N.
+    """
+    n = int(task_ids.shape[0])
+    p = n if pad_to is None else int(pad_to)
+    if p < n:
+        raise ValueError(f"pad_to {p} is smaller than the {n} episodes")
+    pad = lambda x: jnp.concatenate([jnp.asarray(x), jnp.repeat(jnp.asarray(x)[:1], p - n, axis=0)])
+    tasks = jnp.repeat(pad(task_ids)[:, None], CHAIN_LENGTH, axis=1).astype(jnp.int32)
+    phrasings = jnp.repeat(pad(phrasing_ids)[:, None], CHAIN_LENGTH, axis=1).astype(jnp.int32)
+    lengths = (jnp.arange(p) < n).astype(jnp.int32)
+    return pad(scene_ids).astype(jnp.int32), pad(codes).astype(jnp.int32), tasks, lengths, phrasings
+
+
+def summarize_tasks(success, task_ids) -> dict:
+    """Per-task success rate and the mean over tasks from success [N] and task_ids [N]."""
+    success, task_ids = np.asarray(success), np.asarray(task_ids)
+    per_task = {symbolic.TASK_NAMES[t]: float(success[task_ids == t].mean()) for t in np.unique(task_ids)}
+    return {
+        "mean_task_success": float(np.mean(list(per_task.values()))),
+        "episodes": int(success.size),
+        "per_task": per_task,
+    }
 
 
 def eval_setups(num: int, scene: str):

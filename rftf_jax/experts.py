@@ -25,12 +25,19 @@ block (stack_block: the one nearest another table block, which becomes the base)
 the top block of a stack; push_into_drawer the block that touches only the table.
 
 Lift-then-place. `PlaytableEnv.reset` cannot start with a block in the hand (nor stacked, nor in the
-drawer), so place_in_slider, place_in_drawer and stack_block episodes are *lift-then-place*: when no
+drawer), so place_in_slider, place_in_drawer and stack_block run as *lift-then-place* programs: when no
 block is held at `expert_init` the expert first grasps and lifts the chosen block, then carries and
-releases it; when one is held (e.g. after a lift_* task in a chain) it starts at the carry. Their
-success rules compare against the state when the robot held the block: take `start_info` at the
-moment `placing(expert_state)` first turns true (the tests do). unstack_block and lift_*_block_drawer
-need a start that only other tasks reach (stack_block, place_in_drawer): chain them.
+releases it; when one is held (after a lift_* task in a chain) it starts at the carry. Their success
+rules compare against the state when the robot held the block: a caller that runs the whole program
+takes `start_info` when `placing(expert_state)` first turns true. The demonstrations
+(`rftf_jax.demos`) instead run lift_X_block_table as an unrecorded prefix task and start the place task
+(re-initialised, so at the carry) at the step that lift succeeds, as in an evaluation chain;
+unstack_block and lift_*_block_drawer likewise follow stack_block / place_in_drawer there.
+
+Steering the held block. A carried block slides along the pad faces (up to ~1 mm a step, more the
+further it already sits off-centre; docs/experts.md). The place program records the block's offset in
+the hand during the carry and shifts the lowering, release and retreat goals by it, so the block, not
+the tcp, is put on the target.
 
 Choices and differences from CALVIN's demonstrations:
 - push_{color}_block_{left,right} default to a *drag* (`ExpertConfig.push_style="drag"`): grasp the
@@ -95,6 +102,7 @@ SLIDER_TRAVEL = 0.2
 SWITCH_TRAVEL = 0.07
 DRAWER_APPROACH_DY = -0.012  # keeps the +y pad clear of the table's front edge on the way down
 YAW_TOL = 0.03
+HOLD_OFF_MAX = 0.06  # a larger tcp-block offset means the block is not really in the hand
 BIG = 10_000
 
 
@@ -126,15 +134,30 @@ class ExpertConfig:
 
 
 # --------------------------------------------------------------------------------------------------
-# Programs: (ref, offset, yaw, gripper, speed, tol, min_steps, max_steps)
+# Programs: (ref, offset, yaw, gripper, speed, tol, min_steps, max_steps, steer)
+# steer: MEASURE: the block's offset in the hand (tcp - block) is recorded while it is held; SHIFTED: the
+# goal is where the *held block* should go, so the tcp goal is shifted by the last recorded offset and a
+# block that slid in the pads still lands on target. (Shifting by the live offset instead feeds back: a
+# block that slips against the motion moves the goal further on, and the tcp runs away from it.)
+NO_STEER, MEASURE, SHIFTED = 0, 1, 2
 
 
-def _wp(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN, speed=1.0, tol=0.01, min_steps=0, max_steps=60):
-    return (ref, tuple(off), yaw, grip, speed, tol, min_steps, max_steps)
+def _wp(
+    ref,
+    off=(0.0, 0.0, 0.0),
+    yaw=GRASP,
+    grip=OPEN,
+    speed=1.0,
+    tol=0.01,
+    min_steps=0,
+    max_steps=60,
+    steer=NO_STEER,
+):
+    return (ref, tuple(off), yaw, grip, speed, tol, min_steps, max_steps, steer)
 
 
-def _hold(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN):
-    return _wp(ref, off, yaw, grip, max_steps=BIG)
+def _hold(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN, steer=NO_STEER):
+    return _wp(ref, off, yaw, grip, max_steps=BIG, steer=steer)
 
 
 _GRASP_BLOCK = [
@@ -150,14 +173,15 @@ _LIFT = [
 CARRY_PHASE = len(_LIFT)  # first waypoint after the lift: where a held-block start begins
 
 
-def _place(release_dz):
+def _place(dz):
+    """Lift, carry above GOAL_A, lower the block to `dz` above GOAL_A, let go, back off."""
     return [
         *_LIFT,
-        _wp(GOAL_B, yaw=PLACE, grip=CLOSE, speed=CARRY_SPEED, tol=0.015, max_steps=120),
-        _wp(GOAL_A, (0, 0, release_dz), yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.006, max_steps=40),
-        _wp(GOAL_A, (0, 0, release_dz), yaw=PLACE, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
-        _wp(GOAL_A, (0, 0, 0.1), yaw=PLACE, grip=OPEN, max_steps=30),
-        _hold(GOAL_A, (0, 0, 0.1), yaw=PLACE),
+        _wp(GOAL_B, yaw=PLACE, grip=CLOSE, speed=CARRY_SPEED, tol=0.015, max_steps=120, steer=MEASURE),
+        _wp(GOAL_A, (0, 0, dz), yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.006, max_steps=40, steer=SHIFTED),
+        _wp(GOAL_A, (0, 0, dz), yaw=PLACE, grip=OPEN, tol=1.0, min_steps=10, max_steps=10, steer=SHIFTED),
+        _wp(GOAL_A, (0, 0, 0.1), yaw=PLACE, grip=OPEN, max_steps=30, steer=SHIFTED),
+        _hold(GOAL_A, (0, 0, 0.1), yaw=PLACE, steer=SHIFTED),
     ]
 
 
@@ -241,12 +265,13 @@ def _program_tables():
     tol = np.zeros((n_p, N_WAYPOINTS), np.float32)
     mins = np.zeros((n_p, N_WAYPOINTS), np.int32)
     maxs = np.zeros((n_p, N_WAYPOINTS), np.int32)
+    steer = np.zeros((n_p, N_WAYPOINTS), np.int32)
     for p, prog in enumerate(PROGRAMS.values()):
         prog = prog + [prog[-1]] * (N_WAYPOINTS - len(prog))  # pad with the final hold
-        for w, (r, o, y, g, s, t, mn, mx) in enumerate(prog):
+        for w, (r, o, y, g, s, t, mn, mx, st) in enumerate(prog):
             ref[p, w], off[p, w], yaw[p, w], grip[p, w] = r, o, y, g
-            speed[p, w], tol[p, w], mins[p, w], maxs[p, w] = s, t, mn, mx
-    return ref, off, yaw, grip, speed, tol, mins, maxs
+            speed[p, w], tol[p, w], mins[p, w], maxs[p, w], steer[p, w] = s, t, mn, mx, st
+    return ref, off, yaw, grip, speed, tol, mins, maxs, steer
 
 
 _TABLES = _program_tables()
@@ -325,6 +350,8 @@ class ExpertState:
       yaws: [4] reference yaws YAW0, GRASP, PLACE, FIXTURE.
       extra_wait: [N_WAYPOINTS] int32 per-episode timing jitter added to each waypoint's min steps.
       goal_noise: [3] per-episode offset added to the approach goals.
+      hold_off: [3] tcp minus block position when the block was last measured in the hand (its
+        start offset if held at init, else 0): SHIFTED waypoints add it to their tcp goal.
     """
 
     program: jax.Array
@@ -335,6 +362,7 @@ class ExpertState:
     yaws: jax.Array
     extra_wait: jax.Array
     goal_noise: jax.Array
+    hold_off: jax.Array
 
 
 def _only_robot(c):
@@ -413,9 +441,10 @@ def expert_init(
 
     slider_left = info.slider > SLIDER_MIDDLE
     right_side = slider_left if config.slider_side == "free" else ~slider_left
-    mount_x = info.shelf_center_x - 0.005
-    # Candidate spots on the chosen shelf side; the one farthest from the other blocks.
-    cand_x = mount_x + jnp.where(right_side, jnp.array([0.14, 0.09, 0.19]), jnp.array([-0.24, -0.29, -0.19]))
+    # Candidate spots on the chosen half of the shelf board (x within 0.25 of shelf_center_x), the one
+    # farthest from the other blocks; the outer ones keep the longest block (8 cm) 3 cm inside the board.
+    spots = jnp.array([0.13, 0.08, 0.18])
+    cand_x = info.shelf_center_x + jnp.where(right_side, spots, -spots)
     cand = jnp.stack([cand_x, jnp.full(3, 0.085), jnp.full(3, layouts.SHELF_TOP_Z + half[block, 2])], -1)
     others = jnp.arange(3) != block
     d_c = jnp.linalg.norm(cand[:, None, :2] - pos[None, :, :2], axis=-1)
@@ -479,6 +508,7 @@ def expert_init(
         yaws=yaws,
         extra_wait=extra_wait,
         goal_noise=goal_noise,
+        hold_off=jnp.where(held[block], tcp0 - b_pos, 0.0),
     )
 
 
@@ -492,12 +522,19 @@ def expert_act(
     """One expert action [7] (cartesian_rel) and the updated expert memory."""
     es = expert_state
     prog = es.program
-    ref_t, off_t, yaw_t, grip_t, speed_t, tol_t, min_t, max_t = (jnp.asarray(t) for t in _TABLES)
+    ref_t, off_t, yaw_t, grip_t, speed_t, tol_t, min_t, max_t, steer_t = (jnp.asarray(t) for t in _TABLES)
     w = es.phase
-    refs = es.refs.at[BLOCK].set(env_state.info.block_pos[es.block])
+    info = env_state.info
+    b_pos = info.block_pos[es.block]
+    refs = es.refs.at[BLOCK].set(b_pos)
     # Approach waypoints (those that end above something, or the first of a program) get the jitter.
     noise = jnp.where(w <= 1, es.goal_noise, 0.0)
-    goal = refs[ref_t[prog, w]] + off_t[prog, w] + noise
+    # Steering (see the programs): record the held block's offset in the hand, or shift the goal by it.
+    off_live = info.tcp_pos - b_pos
+    held = _only_robot(info.contacts)[es.block] & (jnp.linalg.norm(off_live) < HOLD_OFF_MAX)
+    hold_off = jnp.where((steer_t[prog, w] == MEASURE) & held, off_live, es.hold_off)
+    shift = jnp.where(steer_t[prog, w] == SHIFTED, hold_off, 0.0)
+    goal = refs[ref_t[prog, w]] + off_t[prog, w] + noise + shift
     yaw = es.yaws[yaw_t[prog, w]]
     grip = grip_t[prog, w]
     action = servo_action(env_state, goal, yaw, grip, config.env_config, gain=config.servo_gain)
@@ -514,7 +551,7 @@ def expert_act(
     advance = reached | (t >= max_t[prog, w])
     last = jnp.asarray(_N_STEPS)[prog] - 1
     phase = jnp.minimum(w + advance.astype(jnp.int32), last)
-    new = es.replace(phase=phase, t_phase=jnp.where(advance, 0, t))
+    new = es.replace(phase=phase, t_phase=jnp.where(advance, 0, t), hold_off=hold_off)
     return action, new
 
 

@@ -8,6 +8,11 @@ and take RFTF advantages (`rewards.episode_advantages`, a reverse `lax.scan`); t
 shuffled minibatches with loss = clipped surrogate + kl_coef * KL to the frozen base policy. Only the
 action tokens and head learn: gradients of the other groups are zeroed by the optimiser
 (`models.freeze_optimizer`). The Python loop outside only logs, adapts kl_coef and checkpoints.
+
+With a `mesh` (`rftf_jax.parallel`), the same iteration runs data-parallel: each device steps its
+slice of the envs, the per-step arrays and minibatches are split over the devices, parameters are
+replicated and gradients are averaged over the whole (global) minibatch; the result matches one
+device for the same seed and `num_envs` up to float reduction order.
 """
 
 from __future__ import annotations
@@ -19,7 +24,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rftf_jax import distributions, models, ppo, rewards, rollout
+from rftf_jax import distributions, models, parallel, ppo, rewards, rollout
+from rftf_jax.envs import layouts
 from rftf_jax.envs.playtable import PlaytableEnv
 from rftf_jax.tasks import instructions, symbolic
 
@@ -88,51 +94,73 @@ def init_state(cfg: FinetuneConfig, policy_params: dict, value_params: dict, key
     )
 
 
-def make_train_iteration(env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.ModelConfig, scene_ids):
+def make_train_iteration(
+    env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.ModelConfig, scene_ids, mesh=None
+):
     """The compiled iteration for one env, config and model: (FinetuneState) -> (FinetuneState, metrics).
 
     scene_ids: the global scene ids to fine-tune in (e.g. [3] for D, [0, 1, 2] for ABC).
+
+    The scene set and `cfg.dense` enter the compiled program as arguments, not constants, so runs that
+    differ only in them (ABC or D, dense or sparse) share one program: the same jitted function within
+    a process, and with the JAX implementation the same entry of the persistent compilation cache
+    (`rftf_jax.jaxcache`) across processes.
+    mesh: None for one device, or a `parallel.make_mesh` mesh to split the cfg.num_envs envs over (it
+      must divide them); the state then goes in replicated on it (`parallel.replicate`) and comes
+      out so, as do the metrics.
     """
     table = jnp.asarray(instructions.embedding_table())
     phr_ids, phr_counts = (jnp.asarray(x) for x in instructions.phrasing_index("train"))
     codes = jnp.asarray(symbolic.initial_state_codes())
     applicable = jnp.asarray(symbolic.initial_applicability_table())
-    scene_ids = jnp.asarray(scene_ids, jnp.int32)
+    weights = scene_weights(scene_ids)
     n_steps = cfg.num_envs * cfg.horizon
     if n_steps % cfg.minibatches:
         raise ValueError("num_envs * horizon must be divisible by minibatches")
+    parallel.check_batch(cfg.num_envs, mesh)
+    shard = lambda t: parallel.constrain(t, mesh)  # batch axis over the devices; identity without a mesh
 
-    def iteration(state: FinetuneState):
+    def iteration(state: FinetuneState, weights: jax.Array, dense: jax.Array):
         key, k_setup, k_scene, k_phr, k_roll, k_ppo = jax.random.split(state.key, 6)
         idx, task = symbolic.sample_task_pairs(k_setup, cfg.num_envs, codes, applicable)
-        scenes = jax.random.choice(k_scene, scene_ids, (cfg.num_envs,))
+        scenes = jax.random.choice(k_scene, weights.shape[0], (cfg.num_envs,), p=weights).astype(jnp.int32)
         phrasing = instructions.sample_phrasing_ids(k_phr, task, phr_ids, phr_counts)
 
         def p_init(k, task_id, s):
             return ()
 
-        def p_act(k, task_id, phrasing_id, s, carry):
-            x = models.PolicyInput.single_frame(
-                table[phrasing_id][None], s.obs.robot_obs[None], s.obs.scene_obs[None], s.obs.layout[None]
-            )
-            mean, log_std, logit = models.policy_apply(state.params, x, mcfg)
-            return distributions.sample_action(k, mean, log_std, logit)[0], carry
+        def one_env(params, k, scene, init_codes, task_id, phrasing_id):
+            def p_act(k, task_id, phrasing_id, s, carry):
+                x = models.PolicyInput.single_frame(
+                    table[phrasing_id][None], s.obs.robot_obs[None], s.obs.scene_obs[None], s.obs.layout[None]
+                )
+                mean, log_std, logit = models.policy_apply(params, x, mcfg)
+                return distributions.sample_action(k, mean, log_std, logit)[0], carry
 
-        eps, _ = rollout.rollout(env, p_init, p_act, k_roll, scenes, codes[idx], task, phrasing, cfg.horizon)
+            ep, _ = rollout.episode(
+                env, p_init, p_act, k, scene, init_codes, task_id, phrasing_id, cfg.horizon
+            )
+            return ep
+
+        # `rollout.rollout`, with each device stepping its slice of envs: the per-env keys are split
+        # from k_roll for the whole batch (as `rollout.rollout` does), whatever the device count.
+        env_keys = jax.random.split(k_roll, cfg.num_envs)
+        eps = parallel.map_envs(one_env, mesh)(state.params, env_keys, scenes, codes[idx], task, phrasing)
+        eps = shard(eps)
         obs_all = (eps.robot_obs, eps.scene_obs, eps.layout)  # [B, T+1, d]
         values = models.value_apply(
-            state.value_params, models.PolicyInput.flatten_frames(table[phrasing], *obs_all), mcfg
+            state.value_params, shard(models.PolicyInput.flatten_frames(table[phrasing], *obs_all)), mcfg
         )
         values = values.reshape(cfg.num_envs, cfg.horizon + 1)
         adv, rew = jax.vmap(
             lambda v, m, s: rewards.episode_advantages(
-                v, m, s, cfg.gamma, cfg.lam, cfg.eta_success, cfg.eta_failure, dense=cfg.dense
+                v, m, s, cfg.gamma, cfg.lam, cfg.eta_success, cfg.eta_failure, dense=dense
             )
         )(values, eps.valid, eps.success)
         act_valid = eps.valid[:, :-1] & eps.valid[:, 1:]
         obs_act = tuple(x[:, :-1] for x in obs_all)  # frames in which the actions were taken
-        x_all = models.PolicyInput.flatten_frames(table[phrasing], *obs_act)
-        actions = eps.actions.reshape(n_steps, -1)
+        x_all = shard(models.PolicyInput.flatten_frames(table[phrasing], *obs_act))
+        actions = shard(eps.actions.reshape(n_steps, -1))
 
         def logp_of(params, x, a):
             mean, log_std, logit = models.policy_apply(params, x, mcfg)
@@ -140,7 +168,7 @@ def make_train_iteration(env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.Mo
 
         logp_old = jax.lax.stop_gradient(logp_of(state.params, x_all, actions))
         logp_ref = jax.lax.stop_gradient(logp_of(state.ref_params, x_all, actions))
-        flat_adv, flat_valid = adv.reshape(n_steps), act_valid.reshape(n_steps)
+        flat_adv, flat_valid = shard((adv.reshape(n_steps), act_valid.reshape(n_steps)))
         tx = make_optimizer(cfg, state.params)
 
         def loss_fn(params, mb):
@@ -158,6 +186,7 @@ def make_train_iteration(env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.Mo
                 params, opt_state = c
                 take = lambda t: jax.tree.map(lambda y: y[ix], t)
                 mb = (take(x_all), actions[ix], logp_old[ix], logp_ref[ix], flat_adv[ix], flat_valid[ix])
+                mb = shard(mb)  # each device differentiates its part; XLA all-reduces the gradient
                 (loss, (kl, clip)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
                 updates, opt_state = tx.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), (loss, kl, clip)
@@ -182,7 +211,45 @@ def make_train_iteration(env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.Mo
         new = state.replace(params=params, opt_state=opt_state, key=key, iteration=state.iteration + 1)
         return new, metrics
 
-    return jax.jit(iteration, donate_argnums=0)
+    # One jitted function per (env, config up to `dense`, model, mesh): within a process its
+    # compilation is reused by every run that differs only in the scenes or the reward.
+    memo_key = (id(env), dataclasses.replace(cfg, dense=True), mcfg, id(mesh))
+    if memo_key not in _JITTED:
+        if mesh is None:
+            jitted = jax.jit(iteration, donate_argnums=0)
+        else:
+            rep = parallel.replicated(mesh)
+            jitted = jax.jit(iteration, donate_argnums=0, in_shardings=rep, out_shardings=rep)
+        _JITTED[memo_key] = (jitted, env, mesh)  # env and mesh held so their ids stay theirs
+    return _Iteration(_JITTED[memo_key][0], weights, jnp.bool_(cfg.dense))
+
+
+_JITTED: dict = {}
+
+
+def scene_weights(scene_ids, num_scenes: int = len(layouts.SCENES)) -> jax.Array:
+    """[num_scenes] float32 sampling weights, uniform over `scene_ids` (global ids, A=0 .. D=3)."""
+    ids = [int(i) for i in scene_ids]
+    if not ids or min(ids) < 0 or max(ids) >= num_scenes:
+        raise ValueError(f"scene ids must be in 0..{num_scenes - 1}, got {ids}")
+    return jnp.zeros(num_scenes, jnp.float32).at[jnp.asarray(ids)].set(1.0 / len(set(ids)))
+
+
+class _Iteration:
+    """`iteration(state) -> (state, metrics)`: the jitted program with this run's scene weights and
+    reward flag bound (`lower` and `_cache_size` as on a jitted function)."""
+
+    def __init__(self, jitted, weights: jax.Array, dense: jax.Array):
+        self.jitted, self.weights, self.dense = jitted, weights, dense
+
+    def __call__(self, state: FinetuneState):
+        return self.jitted(state, self.weights, self.dense)
+
+    def lower(self, state: FinetuneState):
+        return self.jitted.lower(state, self.weights, self.dense)
+
+    def _cache_size(self) -> int:
+        return self.jitted._cache_size()
 
 
 def adapt_kl(state: FinetuneState, kl: float, cfg: FinetuneConfig) -> FinetuneState:
@@ -202,10 +269,13 @@ def train_ppo(
     seed: int = 0,
     save_every: int = 1,
     progress: bool = True,
+    mesh=None,
 ) -> list[dict]:
     """The Python loop: iterate, log a line per iteration (episodes/s, success, KL, clip fraction, mean
     value), adapt the KL coefficient, checkpoint (resuming from the latest checkpoint in `out_dir`).
-    Metrics also go to `<out_dir>.metrics.jsonl`. Returns the metrics of the iterations run now."""
+    Metrics also go to `<out_dir>.metrics.jsonl`. Returns the metrics of the iterations run now.
+    mesh: as in `make_train_iteration` (None: one device); with several processes only process 0
+    prints and writes the metrics file."""
     import json
     import time
     from pathlib import Path
@@ -213,14 +283,15 @@ def train_ppo(
     from rftf_jax import checkpoint
 
     out_dir = Path(out_dir)
-    state = init_state(cfg, policy_params, value_params, jax.random.PRNGKey(seed))
+    state = parallel.replicate(init_state(cfg, policy_params, value_params, jax.random.PRNGKey(seed)), mesh)
+    progress = progress and parallel.is_main_process()
     run_config = {"stage": "ppo", "scenes": [int(s) for s in scene_ids], "seed": seed,
                   **dataclasses.asdict(cfg), "model": dataclasses.asdict(mcfg)}  # fmt: skip
     if checkpoint.latest_step(out_dir) is not None:
         state = checkpoint.restore(out_dir, state, config=run_config)
         if progress:
             print(f"resuming from iteration {int(state.iteration)} in {out_dir}")
-    step = make_train_iteration(env, cfg, mcfg, scene_ids)
+    step = make_train_iteration(env, cfg, mcfg, scene_ids, mesh=mesh)
     rows = []
     t0 = time.perf_counter()
     start = int(state.iteration)
@@ -232,8 +303,9 @@ def train_ppo(
         m |= {"iteration": it + 1, "episodes": (it + 1) * cfg.num_envs, "kl_coef": float(state.kl_coef),
               "iteration_s": time.perf_counter() - t_it}  # fmt: skip
         rows.append(m)
-        with open(out_dir.parent / f"{out_dir.name}.metrics.jsonl", "a") as f:
-            f.write(json.dumps(m) + "\n")
+        if parallel.is_main_process():
+            with open(out_dir.parent / f"{out_dir.name}.metrics.jsonl", "a") as f:
+                f.write(json.dumps(m) + "\n")
         if (it + 1) % save_every == 0 or it + 1 == iterations:
             checkpoint.save(out_dir, it + 1, state, run_config)
         if progress:

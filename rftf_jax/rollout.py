@@ -10,6 +10,20 @@ An episode ends at the first step whose state satisfies the task's success rule 
 state, or after `horizon` actions. After it ends the env keeps its last state (the step is still
 computed, as everything in a vmapped batch is, but its result is discarded), so the recorded arrays
 are padded and `valid` marks the real frames.
+
+Prefix tasks (optional, `prefix_task_ids`): tasks the same policy runs first, *unrecorded*, one after
+the other as in a CALVIN chain: each ends when its rule holds against the state it began in, the
+policy's carry is then re-initialised (`init`) for the next one, and the recorded episode, with the
+rule's start state, begins at the step the last prefix task succeeds. This gives episodes of tasks that
+no reset state admits (place_in_slider after lift_X_block_table, unstack_block after a stack, ...),
+starting exactly where they start in an evaluation chain. The scan then runs `start_steps + horizon`
+steps; the recorded part is still at most `horizon` actions, shifted to the front of the arrays.
+
+Settling (optional, `settle_steps`): `PlaytableEnv.reset` spawns the blocks 1 mm above their surfaces,
+so no contact sensor fires in the reset state, and every rule that asks what a block touched at the
+start (lift, push, push_into_drawer, and the prefix tasks' lifts) can never hold against it. With
+`settle_steps = n > 0` the env first takes n resting steps (no motion, gripper open), unrecorded, and
+the settled state is the episode's s_0 and the rules' start state (its `step` counter is reset to 0).
 """
 
 from __future__ import annotations
@@ -22,7 +36,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rftf_jax.envs.playtable import EnvState, PlaytableEnv, where_state
-from rftf_jax.tasks import rules
+from rftf_jax.tasks import instructions, rules
 
 PolicyInit = Callable[[jax.Array, jax.Array, EnvState], Any]
 PolicyAct = Callable[[jax.Array, jax.Array, jax.Array, EnvState, Any], tuple[jax.Array, Any]]
@@ -41,6 +55,9 @@ class Episodes:
       length: [B] int32, L, the number of actions taken.
       success: [B] bool, the task's rule held at s_L.
       scene_id, task_id, phrasing_id: [B] int32.
+      start_step: [B] int32, the env step of s_0: 0 without prefix tasks, else the number of
+        unrecorded prefix steps; -1 where the prefix never completed (then length 0 and no valid
+        frame: such an episode holds nothing to keep).
     """
 
     robot_obs: jax.Array
@@ -53,6 +70,7 @@ class Episodes:
     scene_id: jax.Array
     task_id: jax.Array
     phrasing_id: jax.Array
+    start_step: jax.Array | None = None
 
 
 def _select(pred, a, b):
@@ -69,11 +87,26 @@ def episode(
     task_id: jax.Array,
     phrasing_id: jax.Array,
     horizon: int,
+    prefix_task_ids: jax.Array | None = None,
+    prefix_phrasing_ids: jax.Array | None = None,
+    start_steps: int = 0,
+    settle_steps: int = 0,
 ) -> tuple[Episodes, EnvState]:
     """One episode of one env (unbatched; `rollout` vmaps it). Returns the episode's arrays (without
-    the batch axis) and the final env state."""
+    the batch axis) and the final env state.
+
+    prefix_task_ids: optional [K] int32 tasks to run unrecorded before `task_id` (-1 entries are
+    skipped, so one batch can mix prefixes of different lengths); prefix_phrasing_ids: [K] their
+    phrasings (None: each task's first training phrasing); start_steps (static): extra scan steps
+    for the prefix; settle_steps (static): resting steps after the reset. See the module docstring.
+    """
+    if prefix_task_ids is not None:
+        return _prefixed_episode(
+            env, init, act, key, scene_id, init_codes, task_id, phrasing_id, horizon,
+            prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps,
+        )  # fmt: skip
     k_reset, k_init, k_steps = jax.random.split(key, 3)
-    s0 = env.reset(k_reset, scene_id, init_codes)
+    s0 = settle(env, env.reset(k_reset, scene_id, init_codes), settle_steps)
     carry0 = init(k_init, task_id, s0)
 
     def body(c, k):
@@ -102,6 +135,102 @@ def episode(
         scene_id=jnp.asarray(scene_id, jnp.int32),
         task_id=jnp.asarray(task_id, jnp.int32),
         phrasing_id=jnp.asarray(phrasing_id, jnp.int32),
+        start_step=jnp.int32(0),
+    )
+    return ep, final
+
+
+def settle(env: PlaytableEnv, state: EnvState, n: int) -> EnvState:
+    """`n` (static) resting steps (no motion, gripper open) for one env; the result's step counter is
+    0. n = 0 returns `state` unchanged."""
+    if n <= 0:
+        return state
+    size = 8 if env.config.action_mode == "joint" else 7
+    rest = jnp.zeros(size, jnp.float32).at[-1].set(1.0)
+    state = jax.lax.fori_loop(0, n, lambda _, s: env.step(s, rest), state)
+    return state.replace(step=jnp.zeros_like(state.step))
+
+
+def _prefixed_episode(
+    env, init, act, key, scene_id, init_codes, task_id, phrasing_id, horizon,
+    prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps,
+):  # fmt: skip
+    """`episode` after unrecorded prefix tasks (see the module docstring)."""
+    task_id = jnp.asarray(task_id, jnp.int32)
+    phrasing_id = jnp.asarray(phrasing_id, jnp.int32)
+    prefix = jnp.asarray(prefix_task_ids, jnp.int32)
+    n_prefix = prefix.shape[0]
+    if prefix_phrasing_ids is None:
+        first_train = jnp.asarray(instructions.phrasing_index("train")[0][:, 0])
+        prefix_phr = first_train[jnp.maximum(prefix, 0)]
+    else:
+        prefix_phr = jnp.asarray(prefix_phrasing_ids, jnp.int32)
+    slots = jnp.arange(n_prefix)
+
+    def next_stage(stage):
+        """The first stage >= `stage` with a real prefix task, or n_prefix (the recorded task)."""
+        cand = (slots >= stage) & (prefix >= 0)
+        return jnp.where(jnp.any(cand), jnp.argmax(cand), n_prefix).astype(jnp.int32)
+
+    def current(stage):
+        i = jnp.minimum(stage, n_prefix - 1)
+        rec = stage >= n_prefix
+        return jnp.where(rec, task_id, prefix[i]), jnp.where(rec, phrasing_id, prefix_phr[i])
+
+    k_reset, k_init, k_steps = jax.random.split(key, 3)
+    s0 = settle(env, env.reset(k_reset, scene_id, init_codes), settle_steps)
+    stage0 = next_stage(jnp.int32(0))
+    carry0 = init(k_init, current(stage0)[0], s0)
+    t_start0 = jnp.where(stage0 >= n_prefix, 0, -1).astype(jnp.int32)
+
+    def body(c, inp):
+        state, pcarry, stage, start_info, n_rec, t_start, done = c
+        t, k = inp
+        k_act, k_new = jax.random.split(k)
+        task_now, phr_now = current(stage)
+        action, pcarry_next = act(k_act, task_now, phr_now, state, pcarry)
+        nxt = env.step(state, action)
+        ok = rules.success(task_now, start_info, nxt.info)
+        live = ~done
+        recording = live & (stage >= n_prefix)
+        ok_main = recording & ok
+        n_rec = n_rec + recording.astype(jnp.int32)
+        switched = live & (stage < n_prefix) & ok
+        stage = jnp.where(switched, next_stage(stage + 1), stage)
+        begins = switched & (stage >= n_prefix)
+        t_start = jnp.where(begins, t + 1, t_start)
+        fresh = init(k_new, current(stage)[0], nxt)
+        pcarry_next = _select(switched, fresh, pcarry_next)
+        start_info = _select(switched, nxt.info, start_info)
+        state = where_state(live, nxt, state)
+        pcarry = _select(live, pcarry_next, pcarry)
+        done = done | ok_main | (n_rec >= horizon)
+        out = (state.obs, action, ok_main)
+        return (state, pcarry, stage, start_info, n_rec, t_start, done), out
+
+    total = horizon + start_steps
+    c0 = (s0, carry0, stage0, s0.info, jnp.int32(0), t_start0, jnp.bool_(False))
+    xs = (jnp.arange(total, dtype=jnp.int32), jax.random.split(k_steps, total))
+    (final, _, _, _, n_rec, t_start, _), (obs, actions, ok) = jax.lax.scan(body, c0, xs)
+    cat = lambda first, rest: jnp.concatenate([first[None], rest], axis=0)
+    started = t_start >= 0
+    # the recorded part, frames t_start .. t_start + horizon, moved to the front (later indices clip
+    # to the last frame, which is frozen once the episode is over)
+    i_frame = jnp.minimum(jnp.maximum(t_start, 0) + jnp.arange(horizon + 1), total)
+    i_act = jnp.minimum(jnp.maximum(t_start, 0) + jnp.arange(horizon), total - 1)
+    length = jnp.where(started, n_rec, 0).astype(jnp.int32)
+    ep = Episodes(
+        robot_obs=cat(s0.obs.robot_obs, obs.robot_obs)[i_frame],
+        scene_obs=cat(s0.obs.scene_obs, obs.scene_obs)[i_frame],
+        layout=cat(s0.obs.layout, obs.layout)[i_frame],
+        actions=actions[i_act],
+        valid=started & (jnp.arange(horizon + 1) <= length),
+        length=length,
+        success=ok.any(),
+        scene_id=jnp.asarray(scene_id, jnp.int32),
+        task_id=task_id,
+        phrasing_id=phrasing_id,
+        start_step=t_start,
     )
     return ep, final
 
@@ -116,15 +245,44 @@ def rollout(
     task_ids: jax.Array,
     phrasing_ids: jax.Array,
     horizon: int,
+    prefix_task_ids: jax.Array | None = None,
+    prefix_phrasing_ids: jax.Array | None = None,
+    start_steps: int = 0,
+    settle_steps: int = 0,
 ) -> tuple[Episodes, EnvState]:
-    """B episodes at once: scene_ids, task_ids, phrasing_ids [B] int32, init_codes [B, 8] int32.
-    Pure; jit it with `horizon` static (see `make_rollout`)."""
+    """B episodes at once: scene_ids, task_ids, phrasing_ids [B] int32, init_codes [B, 8] int32;
+    optionally prefix_task_ids (and prefix_phrasing_ids) [B, K] int32 (see `episode`).
+    Pure; jit it with `horizon`, `start_steps` and `settle_steps` static (see `make_rollout`)."""
     keys = jax.random.split(key, scene_ids.shape[0])
-    fn = lambda k, s, i, t, p: episode(env, init, act, k, s, i, t, p, horizon)
-    return jax.vmap(fn)(keys, scene_ids, init_codes, task_ids, phrasing_ids)
+    if prefix_task_ids is None:
+        fn = lambda k, s, i, t, p: episode(env, init, act, k, s, i, t, p, horizon, settle_steps=settle_steps)
+        return jax.vmap(fn)(keys, scene_ids, init_codes, task_ids, phrasing_ids)
+    fn = lambda k, s, i, t, p, pt, pp: episode(
+        env, init, act, k, s, i, t, p, horizon, pt, pp, start_steps, settle_steps
+    )
+    return jax.vmap(fn)(
+        keys, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids, prefix_phrasing_ids
+    )
 
 
-def make_rollout(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, horizon: int):
+def make_rollout(
+    env: PlaytableEnv,
+    init: PolicyInit,
+    act: PolicyAct,
+    horizon: int,
+    start_steps: int = 0,
+    settle_steps: int = 0,
+):
     """`rollout` jitted for one env, policy and horizon: (key, scene_ids, init_codes, task_ids,
-    phrasing_ids) -> (Episodes, final EnvState)."""
-    return jax.jit(lambda *args: rollout(env, init, act, *args, horizon=horizon))
+    phrasing_ids[, prefix_task_ids[, prefix_phrasing_ids]]) -> (Episodes, final EnvState).
+    `start_steps` is used by calls with prefix tasks only."""
+
+    def run(
+        key, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids=None, prefix_phrasing_ids=None
+    ):
+        return rollout(
+            env, init, act, key, scene_ids, init_codes, task_ids, phrasing_ids, horizon,
+            prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps,
+        )  # fmt: skip
+
+    return jax.jit(run)

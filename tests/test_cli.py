@@ -14,8 +14,8 @@ def run(*args):
 def test_train_rejects_unknown_stage_and_scene():
     out = run("train.py", "--stage", "fly")
     assert out.returncode == 2 and "unknown stage" in out.stderr
-    out = run("train.py", "--stage", "all")
-    assert out.returncode == 2 and "not implemented yet" in out.stderr
+    out = run("train.py", "--stage", "all", "--preset", "tiny", "--until", "nope", "--out", "/tmp/rftf_cli")
+    assert out.returncode == 2 and "unknown step 'nope'" in out.stderr and "value-check" in out.stderr
     out = run("train.py", "--stage", "ppo", "--env", "D")
     assert out.returncode == 2 and "--init" in out.stderr
     out = run("train.py", "--stage", "ppo", "--init", "/no/bc", "--value", "/no/value")

@@ -390,3 +390,21 @@ def test_device_batches_streams_to_jax(ds):
     batches = list(D.device_batches(sampler, 3, prefetch=2))
     assert len(batches) == 3
     assert isinstance(batches[0]["robot_obs"], jax.Array) and batches[0]["robot_obs"].shape == (8, 4, 15)
+
+
+def test_first_per_task_is_the_demo_budget(ds):
+    train_ok = ds.split_indices("train", successful_only=True)
+    sub = ds.first_per_task("train", 2)
+    assert set(sub) <= set(train_ok)
+    tasks = ds.task_ids[sub]
+    for t in np.unique(ds.task_ids[train_ok]):
+        want = train_ok[ds.task_ids[train_ok] == t][:2]  # the first two, in episode order
+        np.testing.assert_array_equal(sub[tasks == t], want)
+    only_b = ds.first_per_task("train", 100, scenes=[1])
+    assert (ds.scene_ids[only_b] == 1).all() and len(only_b) == (ds.scene_ids[train_ok] == 1).sum()
+    with pytest.raises(ValueError):
+        ds.first_per_task("train", 0)
+    sampler = D.ChunkSampler(ds, "train", 1, batch_size=64, episodes=sub)
+    assert set(sampler.sample()["episode"]) <= set(sub)
+    with pytest.raises(ValueError, match="empty"):
+        D.ChunkSampler(ds, "train", 1, batch_size=4, episodes=np.array([], np.int64))

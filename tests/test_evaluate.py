@@ -63,19 +63,41 @@ def completed():
     args = (sc, jnp.tile(jnp.asarray(INIT), (3, 1)), tasks)
     first = np.asarray(run(jax.random.PRNGKey(0), *args))
     again = np.asarray(run(jax.random.PRNGKey(0), *args))
-    return first, again, np.asarray(tasks)
+    # the same chains cut to lengths 2, 0 (padding) and 1 (single-task evaluation)
+    short = np.asarray(run(jax.random.PRNGKey(0), *args, lengths=jnp.asarray([2, 0, 1], jnp.int32)))
+    return first, again, np.asarray(tasks), short
 
 
 def test_chains_advance_on_success_and_stop_on_failure(completed):
-    done, _, _ = completed
+    done, _, _, _ = completed
     # on, off, on succeed, open_drawer times out; open_drawer fails at once; the second
     # turn_on_led starts with the LED on, so it can never fire
     assert done.tolist() == [3, 0, 1]
 
 
 def test_same_seed_same_numbers(completed):
-    done, again, tasks = completed
+    done, again, tasks, _ = completed
     np.testing.assert_array_equal(done, again)
     out = evaluate.summarize(done, tasks)
     assert out["L1"] == pytest.approx(2 / 3) and out["L3"] == pytest.approx(1 / 3)
     assert out["avg_len"] == pytest.approx(4 / 3)
+
+
+def test_chain_lengths_end_chains_early(completed):
+    _, _, _, short = completed
+    assert short.tolist() == [2, 0, 1]
+
+
+def test_single_task_chains_pad_to_one_batch():
+    sc, codes, tasks, lengths, phr = evaluate.single_task_chains(
+        jnp.asarray([3, 1]),
+        jnp.asarray(INIT)[None].repeat(2, 0),
+        jnp.asarray([4, 7]),
+        jnp.asarray([9, 11]),
+        5,
+    )
+    assert sc.shape == (5,) and codes.shape == (5, 8) and tasks.shape == (5, 5) and phr.shape == (5, 5)
+    assert lengths.tolist() == [1, 1, 0, 0, 0]
+    assert tasks[:2, 0].tolist() == [4, 7] and phr[:2, 0].tolist() == [9, 11]
+    with pytest.raises(ValueError):
+        evaluate.single_task_chains(sc[:2], codes[:2], tasks[:2, 0], phr[:2, 0], 1)

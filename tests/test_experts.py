@@ -141,3 +141,33 @@ def test_block_tasks(fns):
     tasks = ["rotate_red_block_right", "rotate_pink_block_left", "lift_pink_block_slider", "close_drawer"]
     ok, _ = run_batch(fns, tasks, seed=0, n_steps=220)
     assert ok.all(), dict(zip(tasks, ok.tolist(), strict=True))
+
+
+def test_place_goals_lie_on_their_surfaces(fns):
+    """Where place_in_slider (door left or right) and place_in_drawer put the block: on the free half
+    of the shelf board (x within 0.25 of the cabinet's middle, the block's end at least 1 cm inside),
+    and inside the open drawer. No stepping: expert_init only."""
+    reset, _, init, _, _, _ = fns
+    tasks = ["place_in_slider", "place_in_slider", "place_in_drawer", "place_in_slider"]
+    states = [
+        dict(BASE),
+        dict(BASE, slider="left"),
+        dict(BASE, drawer="open"),
+        dict(BASE, pink_block="table"),
+    ]
+    tid = jnp.asarray([symbolic.TASK_NAMES.index(t) for t in tasks], jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(5), 4)
+    codes = jnp.asarray(np.stack([symbolic.encode_state(s) for s in states]))
+    state = reset(keys, jnp.full(4, SCENE_D, jnp.int32), codes)
+    es = init(keys, tid, state)
+    goal = np.asarray(es.refs[:, experts.GOAL_A])
+    centre = np.asarray(state.info.shelf_center_x)
+    half = experts._BLOCK_HALF[SCENE_D][np.asarray(es.block)]
+    for i in (0, 1, 3):
+        dx = goal[i, 0] - centre[i]
+        assert abs(dx) + half[i, 0] < 0.25 - 0.01, (i, dx)
+        assert 0.03 < goal[i, 1] < 0.15
+        # the free half: left of the middle while the door is right (slider < middle), else right
+        assert (dx > 0) == bool(state.info.slider[i] > experts.SLIDER_MIDDLE), (i, dx)
+    handle = np.asarray(state.obs.layout[2, :3])  # drawer handle
+    assert abs(goal[2, 0] - handle[0]) < 0.05 and goal[2, 1] > handle[1] and goal[2, 2] < 0.46

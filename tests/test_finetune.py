@@ -1,5 +1,7 @@
 """The compiled RFTF iteration, tiny: it runs, compiles once, and changes only the action head."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -81,3 +83,24 @@ def test_a_finetuned_checkpoint_loads_as_a_policy(tmp_path):
     finetune.train_ppo(env, CFG, MCFG, [3], policy, value, tmp_path / "ft", iterations=1, progress=False)
     params, mcfg = bc.load_policy(tmp_path / "ft")
     assert mcfg == MCFG and set(params) == {"encoders", "backbone", "action"}
+
+
+def test_scene_set_and_reward_do_not_change_the_program():
+    """ABC or D, dense or sparse: the same compiled program (so the persistent compilation cache
+    serves all four fine-tuning runs of the protocol), with only its arguments differing."""
+    import dataclasses
+
+    env = make_env("D")
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    policy = models.init_policy(k1, MCFG)
+    state = finetune.init_state(CFG, policy, models.init_value_from_policy(k2, policy, MCFG), k3)
+    step_d = finetune.make_train_iteration(env, CFG, MCFG, [3])
+    sparse = dataclasses.replace(CFG, dense=False)
+    step_abc = finetune.make_train_iteration(env, sparse, MCFG, [0, 1, 2])
+    assert step_abc.jitted is step_d.jitted
+    # the lowered programs match too, up to the ids MJX Warp gives its FFI calls per registration
+    text = lambda step: re.sub(r"call_id = \d+", "", step.lower(state).as_text())  # noqa: E731
+    assert text(step_d) == text(step_abc)
+    np.testing.assert_allclose(finetune.scene_weights([0, 1, 2]), [1 / 3, 1 / 3, 1 / 3, 0])
+    with pytest.raises(ValueError):
+        finetune.scene_weights([4])

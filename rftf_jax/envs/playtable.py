@@ -307,15 +307,20 @@ class PlaytableEnv:
         )
         self._subset_ids = jnp.asarray([layouts.SCENES.index(s) for s in self.scenes], jnp.int32)
 
-        self._mjx_model = mjx.put_model(m, impl=impl)
+        # On this process's own device: the default, jax.devices()[0], belongs to process 0 in a
+        # multi-host run and cannot be closed over elsewhere.
+        device = jax.local_devices()[0]
+        self._mjx_model = mjx.put_model(m, device=device, impl=impl)
         # Warp preallocates contacts for the whole vmapped batch (naconmax counts across all envs: at
         # 96 a batch of 12 envs dropped contacts and blocks fell through the table) and constraint
         # rows per env (each pyramidal contact takes 4 rows).
         sizes = {}
         if impl == "warp":
             sizes = {"naconmax": 32 * self.config.warp_max_envs, "njmax": 400}
-        self._data0 = mjx.make_data(m, impl=impl, **sizes)
+        self._data0 = mjx.make_data(m, device=device, impl=impl, **sizes)
         self._qpos0 = jnp.asarray(m.qpos0, jnp.float32)
+        if impl == "warp":
+            self._mjx_model = _quiet_iteration_warnings(self._mjx_model)
 
     # ----------------------------------------------------------------------------------------------
     # Construction helpers
@@ -612,6 +617,17 @@ class PlaytableEnv:
             scene_obs=scene_obs,
             layout=d.geom_xpos[self._handle_geom].reshape(-1),
         )
+
+
+def _quiet_iteration_warnings(model):
+    """Warp prints a line whenever the solver stops at its iteration cap; the XML's small cap is the
+    chosen trade-off, so drop those two bits and keep every buffer-overflow warning."""
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    impl = model.opt._impl
+    quiet = int(impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    opt = model.opt.replace(_impl=dataclasses.replace(impl, warn_overflow=quiet))
+    return model.replace(opt=opt)
 
 
 @functools.lru_cache(maxsize=8)

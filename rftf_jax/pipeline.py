@@ -1,0 +1,644 @@
+"""The whole RFTF protocol in one command (`python train.py --stage all --preset tiny|paper`).
+
+demonstrations (ABC for training, D for the value model's held-out check) -> base policy (behaviour
+cloning on ABC, plus smaller demonstration budgets for the budget curve) -> value model (from the base
+policy's weights) -> RFTF fine-tuning in ABC and in D, dense and sparse -> CALVIN chain evaluation in D
+(the base policy and the four fine-tuned ones, several seeds) -> `summary.json` and `summary.md` with
+tables shaped like the paper's.
+
+Every step writes a stamp `stages/<step>.json` holding a hash of its config and of its inputs' stamps.
+A rerun skips a step whose stamp matches (and says so); the checkpointed steps (bc, value, ppo) resume
+from their last checkpoint when interrupted; a step whose config changed stops with an error naming
+the stamp, rather than silently mixing results of two configs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rftf_jax import bc, finetune, models, value_train
+
+EVAL_SCENE = "D"
+TRAIN_SCENES = "ABC"
+PPO_RUNS = (("ABC", "dense"), ("ABC", "sparse"), ("D", "dense"), ("D", "sparse"))
+LEVELS = ("L1", "L2", "L3", "L4", "L5", "avg_len")
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """Sizes of one run of the protocol.
+
+    Attributes:
+      demo_episodes: expert episodes in ABC (the training data of BC and the value model).
+      demo_episodes_d: expert episodes in D (only to measure the value model on an unseen scene).
+      demo_batch, demo_horizon: envs per compiled demo rollout; step limit of a demo episode.
+      demo_chains: also demonstrate the tasks that need a prefix chain (`demos.DemoConfig.chains`).
+      bc: the default base policy's training; bc_budgets: demonstrations per task of extra BC runs for
+        the budget curve (the default base uses every demonstration).
+      value: the value model's training.
+      ppo: fine-tuning; ppo_episodes: episodes per fine-tuning run (the paper: about 1000).
+      eval_sequences, eval_seeds, eval_max_steps: CALVIN chain evaluation in D.
+      task_episodes: single-task evaluation, episodes per task (0 skips it), eval_max_steps each.
+    """
+
+    demo_episodes: int
+    demo_episodes_d: int
+    demo_batch: int
+    demo_horizon: int
+    demo_chains: bool
+    bc: bc.BCConfig
+    bc_budgets: tuple[int, ...]
+    value: value_train.ValueTrainConfig
+    ppo: finetune.FinetuneConfig
+    ppo_episodes: int
+    eval_sequences: int
+    eval_seeds: tuple[int, ...]
+    eval_max_steps: int
+    task_episodes: int
+
+
+def _tiny() -> Preset:
+    m = models.ModelConfig.tiny()
+    return Preset(
+        demo_episodes=48,
+        demo_episodes_d=16,
+        demo_batch=16,
+        demo_horizon=120,
+        demo_chains=False,
+        bc=bc.BCConfig(batch=64, lr=1e-3, steps=300, save_every=100, model=m),
+        bc_budgets=(),
+        value=value_train.ValueTrainConfig(windows=8, lr=1e-3, epochs=2, steps_per_epoch=50, model=m),
+        ppo=finetune.FinetuneConfig(num_envs=8, horizon=60, lr=1e-4, minibatches=4),
+        ppo_episodes=16,
+        eval_sequences=8,
+        eval_seeds=(0, 1, 2),
+        eval_max_steps=60,
+        task_episodes=0,
+    )
+
+
+def _paper() -> Preset:
+    # Sized to run on one GPU in two device calls of under 10 minutes (docs/results.md): the model and
+    # CALVIN's evaluation (1000 chains x 3 seeds, 360 steps a subtask) at full size, the data and the
+    # number of optimiser steps far below the paper's (which trained for days on 4 A40s).
+    m = models.ModelConfig()
+    return Preset(
+        demo_episodes=2048,
+        demo_episodes_d=1024,
+        demo_batch=1024,
+        demo_horizon=360,
+        demo_chains=True,
+        bc=bc.BCConfig(batch=256, lr=3e-4, steps=4000, save_every=4000, model=m),
+        bc_budgets=(5, 20),
+        value=value_train.ValueTrainConfig(lr=1e-4, epochs=2, steps_per_epoch=300, model=m),
+        ppo=finetune.FinetuneConfig(num_envs=250, horizon=360, lr=3e-5, minibatches=10),
+        ppo_episodes=1000,
+        eval_sequences=1000,
+        eval_seeds=(0, 1, 2),
+        eval_max_steps=360,
+        task_episodes=20,
+    )
+
+
+PRESETS: dict[str, Callable[[], Preset]] = {"tiny": _tiny, "paper": _paper}
+
+
+def get_preset(name: str, seed: int = 0) -> Preset:
+    """A named preset with `seed` applied to every stage's training seed."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    p = PRESETS[name]()
+    return dataclasses.replace(
+        p,
+        bc=dataclasses.replace(p.bc, seed=seed),
+        value=dataclasses.replace(p.value, seed=seed),
+    )
+
+
+class StageConfigError(RuntimeError):
+    """A finished step's stamp was made with another config."""
+
+
+class _Stop(Exception):
+    """Raised after the step named by `until`."""
+
+
+def _jsonable(x: Any) -> Any:
+    if dataclasses.is_dataclass(x):
+        return _jsonable(dataclasses.asdict(x))
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(_jsonable(obj), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(_jsonable(obj), f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Runner:
+    """Runs named steps once per config: `step(name, config, fn, deps)` returns fn()'s JSON result,
+    or the stamped result when the step already ran with the same config and inputs."""
+
+    def __init__(self, root: Path, progress: bool = True, until: str | None = None):
+        self.root = Path(root)
+        self.progress = progress
+        self.until = until
+        self.hashes: dict[str, str] = {}
+        self.results: dict[str, Any] = {}
+        self.wall: dict[str, float] = {}
+        self.skipped: list[str] = []
+
+    def step(self, name: str, config: Any, fn: Callable[[], Any], deps: tuple[str, ...] = ()) -> Any:
+        h = _digest({"config": config, "inputs": {d: self.hashes[d] for d in deps}})
+        stamp = self.root / "stages" / f"{name}.json"
+        if stamp.exists():
+            saved = json.loads(stamp.read_text())
+            if saved["hash"] != h:
+                raise StageConfigError(
+                    f"{stamp} was made with a different config or inputs; use another --out, or delete "
+                    f"it (and what it made) to redo step {name!r}"
+                )
+            if self.progress:
+                print(f"[{name}] done before with this config ({stamp}); skipping", flush=True)
+            self.hashes[name], self.results[name] = h, saved["result"]
+            self.wall[name] = saved["wall_s"]
+            self.skipped.append(name)
+            if name == self.until:
+                raise _Stop(name)
+            return saved["result"]
+        if self.progress:
+            print(f"[{name}] running", flush=True)
+        t0 = time.perf_counter()
+        result = _jsonable(fn())
+        wall = round(time.perf_counter() - t0, 1)
+        _write_json(stamp, {"name": name, "hash": h, "config": config, "result": result, "wall_s": wall})
+        if self.progress:
+            print(f"[{name}] finished in {wall:.0f} s", flush=True)
+        self.hashes[name], self.results[name], self.wall[name] = h, result, wall
+        if name == self.until:
+            raise _Stop(name)
+        return result
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _mean_std(per_seed: list[dict]) -> dict:
+    return {
+        k: {"mean": float(np.mean([r[k] for r in per_seed])), "std": float(np.std([r[k] for r in per_seed]))}
+        for k in LEVELS
+    }
+
+
+def step_names(preset: Preset) -> list[str]:
+    """The protocol's steps in the order they run (the names of `stages/<step>.json` and of --until)."""
+    names = ["demos-ABC", "demos-D", "bc"] + [f"bc-k{k}" for k in preset.bc_budgets]
+    if preset.task_episodes:
+        names += ["tasks-bc-all-D", "tasks-bc-all-ABC"] + [f"tasks-bc-k{k}-D" for k in preset.bc_budgets]
+    names += ["eval-base", "value", "value-check"]
+    ppo = [f"ppo-{s}-{r}" for s, r in PPO_RUNS]
+    names += ppo + [f"eval-{n}" for n in ppo]
+    if preset.task_episodes:
+        names += [f"tasks-{n}-D" for n in ppo]
+    return names
+
+
+def run(
+    preset_name: str,
+    out: str | os.PathLike | None = None,
+    seed: int = 0,
+    impl: str | None = None,
+    progress: bool = True,
+    preset: Preset | None = None,
+    until: str | None = None,
+    mesh=None,
+) -> dict:
+    """Runs (or continues) the whole protocol; returns the summary dict (also written to
+    `<out>/summary.json` and `<out>/summary.md`).
+
+    Args:
+      preset_name: a key of PRESETS, or a label for `preset` when that is given.
+      out: the results directory (default results/<preset_name>).
+      seed: training seed of every stage (evaluation seeds are the preset's).
+      impl: MJX implementation (None: the machine's default).
+      preset: explicit sizes (research code, tests) instead of the named preset.
+      mesh: fine-tune data-parallel over this `parallel.make_mesh` mesh (None: one device).
+      until: stop after this step (e.g. "value-check"), to split a run over several sessions; the
+        rerun skips what is done.
+    """
+    preset = preset if preset is not None else get_preset(preset_name, seed)
+    if until is not None and until not in step_names(preset):
+        names = ", ".join(step_names(preset))
+        raise ValueError(f"unknown step {until!r} for --until; the steps are: {names}")
+    root = Path(out) if out is not None else Path("results") / preset_name
+    root.mkdir(parents=True, exist_ok=True)
+    _write_json(root / "preset.json", {"preset": preset_name, "seed": seed, **dataclasses.asdict(preset)})
+    r = Runner(root, progress, until)
+    try:
+        return _protocol(preset, preset_name, root, r, seed, impl, progress, mesh)
+    except _Stop as stop:
+        if progress:
+            print(f"stopped after step {stop} (--until); run the same command again without it to go on")
+        return {"stopped_after": str(stop), "wall_s": r.wall}
+
+
+def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int, impl, progress: bool, mesh):
+    import jax
+    import jax.numpy as jnp
+
+    from rftf_jax import data, demos, evaluate, experts
+    from rftf_jax.envs import PlaytableEnv, make_env
+
+    t_start = time.perf_counter()
+
+    def expert_act(key, task_id, phrasing_id, state, carry):
+        return experts.expert_act(key, task_id, state, carry)
+
+    # One env with all four scenes serves every step (demonstrations, evaluation, fine-tuning): the
+    # scene is data, so compiled functions are shared between ABC and D.
+    env = make_env("ABCD", impl=impl)
+
+    # -- demonstrations ------------------------------------------------------------------------
+    def demo_step(scenes: str, episodes: int, seed_offset: int):
+        cfg = demos.DemoConfig(
+            scenes=scenes,
+            episodes=episodes,
+            batch=preset.demo_batch,  # one batch shape (one compile) for both datasets
+            horizon=preset.demo_horizon,
+            chains=preset.demo_chains,
+            seed=seed * 1000 + seed_offset,
+            impl=impl,
+        )
+        path = root / "demos" / scenes
+        r.step(
+            f"demos-{scenes}",
+            cfg,
+            lambda: demos.generate(cfg, path, experts.expert_init, expert_act, overwrite=True, env=env),
+        )
+        return path
+
+    data_abc = demo_step(TRAIN_SCENES, preset.demo_episodes, 0)
+    data_d = demo_step(EVAL_SCENE, preset.demo_episodes_d, 1)
+
+    # -- base policy and budget curve ------------------------------------------------------------
+    def bc_step(name: str, cfg: bc.BCConfig):
+        path = root / name
+        r.step(name, cfg, lambda: bc.train_bc(cfg, data_abc, path, progress=progress), deps=("demos-ABC",))
+        return path
+
+    bc_path = bc_step("bc", preset.bc)
+    budget_paths = {
+        k: bc_step(f"bc-k{k}", dataclasses.replace(preset.bc, demos_per_task=k)) for k in preset.bc_budgets
+    }
+
+    mcfg = preset.bc.model
+    policy_fn = lambda params: bc.greedy_policy(params, mcfg)  # noqa: E731
+
+    # One compiled evaluator for everything: CALVIN chains, and single-task episodes as chains of
+    # length 1 padded to the same batch.
+    chain_eval = evaluate.make_chain_evaluator(env, policy_fn, preset.eval_max_steps)
+    n_eval = max(preset.eval_sequences * len(preset.eval_seeds), preset.task_episodes * _num_startable())
+
+    def single_task(name: str, ckpt: Path, scenes: str, split: str, deps: tuple[str, ...]):
+        def fn():
+            params, _ = bc.load_policy(ckpt)
+            ids = [PlaytableEnv.scene_id(s) for s in scenes]
+            setups = evaluate.task_setups(
+                jax.random.PRNGKey(seed + 17), preset.task_episodes, ids, split=split
+            )
+            n = int(setups[2].shape[0])
+            sc, codes, tk, lengths, phr = evaluate.single_task_chains(*setups, pad_to=n_eval)
+            t0 = time.perf_counter()
+            done = chain_eval(
+                params,
+                jax.random.PRNGKey(seed + 18),
+                sc,
+                codes,
+                tk,
+                progress=progress,
+                lengths=lengths,
+                phrasings=phr,
+            )
+            out = evaluate.summarize_tasks(np.asarray(done)[:n] >= 1, setups[2])
+            return out | {"scenes": scenes, "phrasings": split, "wall_s": round(time.perf_counter() - t0, 1)}
+
+        cfg = {
+            "episodes_per_task": preset.task_episodes,
+            "horizon": preset.eval_max_steps,
+            "scenes": scenes,
+            "split": split,
+            "seed": seed,
+        }
+        return r.step(name, cfg, fn, deps=deps)
+
+    tasks = {}
+    if preset.task_episodes:
+        for label, path in [("all", bc_path)] + [(f"k{k}", p) for k, p in budget_paths.items()]:
+            dep = "bc" if label == "all" else f"bc-{label}"
+            tasks[f"bc-{label}-D"] = single_task(f"tasks-bc-{label}-D", path, EVAL_SCENE, "eval", (dep,))
+            if label == "all":
+                tasks["bc-all-ABC"] = single_task("tasks-bc-all-ABC", path, TRAIN_SCENES, "train", (dep,))
+
+    # -- evaluation in D -------------------------------------------------------------------------------
+    setups = evaluate.eval_setups(preset.eval_sequences, EVAL_SCENE)
+    evals = {}
+
+    def chain_step(label: str, path: Path, dep: str):
+
+        def eval_fn(path=path, label=label):
+            # The seeds' replicas of the N chains run as one batch of S * N envs (on a GPU this costs
+            # far less than S runs); replica r draws its resets and phrasings from PRNGKey(seeds[r])
+            # as `eval.py --seeds` does.
+            params, _ = bc.load_policy(path)
+            reps = len(preset.eval_seeds)
+            n_pad = n_eval - reps * preset.eval_sequences  # length-0 rows: the batch all evaluations share
+            tile = lambda x: jnp.concatenate([x] * reps + [x[:1].repeat(n_pad, 0)])  # noqa: E731
+            keys = jnp.concatenate(
+                [
+                    jax.random.split(jax.random.split(jax.random.PRNGKey(s))[0], preset.eval_sequences)
+                    for s in preset.eval_seeds
+                ]
+                + [jax.random.split(jax.random.PRNGKey(0), n_pad)]
+            )
+            lengths = (jnp.arange(n_eval) < reps * preset.eval_sequences).astype(
+                jnp.int32
+            ) * evaluate.CHAIN_LENGTH
+            t0 = time.perf_counter()
+            if progress:
+                print(f"  {label}: {reps} x {preset.eval_sequences} chains in {EVAL_SCENE}")
+            done = np.asarray(
+                chain_eval(params, keys, *(tile(x) for x in setups), progress=progress, lengths=lengths)
+            )
+            wall = round(time.perf_counter() - t0, 1)
+            per_seed = []
+            for r_, s in enumerate(preset.eval_seeds):
+                part = done[r_ * preset.eval_sequences : (r_ + 1) * preset.eval_sequences]
+                per_seed.append(evaluate.summarize(part, np.asarray(setups[2])) | {"seed": s})
+            return {"per_seed": per_seed, "wall_s": wall, **_mean_std(per_seed)}
+
+        cfg = {
+            "sequences": preset.eval_sequences,
+            "seeds": preset.eval_seeds,
+            "max_steps": preset.eval_max_steps,
+        }
+        evals[label] = r.step(f"eval-{label}", cfg, eval_fn, deps=(dep,))
+
+    chain_step("base", bc_path, "bc")
+
+    # -- value model -------------------------------------------------------------------------------
+    value_path = root / "value"
+
+    def value_fn():
+        init, _ = bc.load_policy(bc_path)
+        return value_train.train_value(
+            preset.value, data_abc, value_path, init_params=init, progress=progress
+        )
+
+    r.step("value", preset.value, value_fn, deps=("demos-ABC", "bc"))
+
+    def value_check():
+        params, vcfg = value_train.load_value(value_path)
+        table = jnp.asarray(_embedding_table())
+        out = {}
+        for label, path in (("ABC-val", data_abc), ("D", data_d)):
+            ds = data.Dataset.open(path, allow_actions=False)
+            scorer = value_train.make_episode_scorer(preset.value, table, int(ds.lengths.max()) + 1)
+            splits = ("val",) if label == "ABC-val" else ("train", "val")
+            parts = [value_train.evaluate_ordering(params, ds, s, scorer) for s in splits]
+            n = sum(p["episodes"] for p in parts)
+            out[label] = {
+                "ordering_accuracy": float(
+                    sum(p["ordering_accuracy"] * p["episodes"] for p in parts) / max(n, 1)
+                ),
+                "spearman": float(np.nanmean([p["spearman"] for p in parts])) if n else float("nan"),
+                "episodes": n,
+                "examples": _value_examples(params, ds, scorer, 3),
+            }
+        return out
+
+    r.step("value-check", {"examples": 3}, value_check, deps=("value", "demos-D"))
+
+    # -- fine-tuning ---------------------------------------------------------------------------------
+    ppo_paths = {}
+    for scenes, reward in PPO_RUNS:
+        name = f"ppo-{scenes}-{reward}"
+        path = root / "ppo" / f"{scenes}-{reward}"
+        cfg = dataclasses.replace(preset.ppo, dense=reward == "dense")
+        iterations = max(1, -(-preset.ppo_episodes // cfg.num_envs))
+
+        def ppo_fn(cfg=cfg, path=path, scenes=scenes, iterations=iterations):
+            policy, _ = bc.load_policy(bc_path)
+            value, _ = value_train.load_value(value_path)
+            ids = [PlaytableEnv.scene_id(s) for s in scenes]
+            path.parent.mkdir(parents=True, exist_ok=True)
+            t0 = time.perf_counter()
+            rows = finetune.train_ppo(
+                env, cfg, mcfg, ids, policy, value, path, iterations, seed=seed, progress=progress, mesh=mesh
+            )
+            wall = time.perf_counter() - t0
+            return {
+                "iterations": iterations,
+                "episodes": iterations * cfg.num_envs,
+                "wall_s": round(wall, 1),
+                "last": rows[-1] if rows else None,
+            }
+
+        r.step(
+            name,
+            {"cfg": cfg, "iterations": iterations, "scenes": scenes, "seed": seed},
+            ppo_fn,
+            deps=("bc", "value"),
+        )
+        ppo_paths[name] = path
+
+    for name, path in ppo_paths.items():
+        chain_step(name, path, name)
+    if preset.task_episodes:
+        for name, path in ppo_paths.items():
+            tasks[f"{name}-D"] = single_task(f"tasks-{name}-D", path, EVAL_SCENE, "eval", (name,))
+
+    summary = _summary(preset_name, preset, r, root, evals, tasks, ppo_paths, time.perf_counter() - t_start)
+    _write_json(root / "summary.json", summary)
+    (root / "summary.md").write_text(render_markdown(summary))
+    if progress:
+        print(render_markdown(summary))
+    return summary
+
+
+def _num_startable() -> int:
+    from rftf_jax.tasks import symbolic
+
+    return int(np.asarray(symbolic.initial_applicability_table()).any(axis=0).sum())
+
+
+def _embedding_table():
+    from rftf_jax.tasks import instructions
+
+    return instructions.embedding_table()
+
+
+def _value_examples(params, ds, scorer, n: int) -> list[dict]:
+    """Per-episode min-max normalised values of the first n successful episodes (any split)."""
+    out = []
+    for i in np.flatnonzero(np.asarray(ds.success))[:n]:
+        ep = ds.episode(int(i), with_actions=False)
+        v = scorer(params, ep, int(ds.phrasing_ids[i]))
+        span = float(v.max() - v.min())
+        from rftf_jax.tasks import symbolic
+
+        out.append(
+            {
+                "episode": int(i),
+                "task": symbolic.TASK_NAMES[int(ds.task_ids[i])],
+                "values": [round(float(x), 4) for x in (v - v.min()) / (span if span > 0 else 1.0)],
+            }
+        )
+    return out
+
+
+def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall) -> dict:
+    import jax
+
+    curves = {}
+    for n, path in ppo_paths.items():
+        rows = _read_jsonl(path.parent / f"{path.name}.metrics.jsonl")
+        curves[n] = [{k: row[k] for k in ("episodes", "success_rate", "kl", "mean_reward")} for row in rows]
+    value_rows = _read_jsonl(root / "value.metrics.jsonl")
+    demos_res = {k: r.results[k] for k in ("demos-ABC", "demos-D")}
+    return {
+        "preset": name,
+        "device": str(jax.devices()[0].device_kind),
+        "backend": jax.default_backend(),
+        "wall_s_total": round(wall, 1),
+        "wall_s": r.wall,
+        "skipped": r.skipped,
+        "demos": {
+            k: {f: v.get(f) for f in ("episodes", "steps", "expert_success", "impl")}
+            for k, v in demos_res.items()
+        },
+        "bc": {k: r.results[k]["metrics"] for k in r.results if k == "bc" or k.startswith("bc-k")},
+        "value": {"epochs": value_rows, "check": r.results["value-check"]},
+        "finetune": {n: r.results[n] for n in ppo_paths} | {"curves": curves},
+        "eval": {
+            "scene": EVAL_SCENE,
+            "sequences": preset.eval_sequences,
+            "seeds": list(preset.eval_seeds),
+            "max_steps": preset.eval_max_steps,
+            "policies": evals,
+        },
+        "single_task": tasks,
+    }
+
+
+def _row(label: str, res: dict) -> str:
+    cells = [f"{res[k]['mean']:.3f} ± {res[k]['std']:.3f}" for k in LEVELS]
+    return f"| {label} | " + " | ".join(cells) + " |"
+
+
+def render_markdown(s: dict) -> str:
+    """The summary as the paper's three tables plus the value model, fine-tuning and timing."""
+    ev = s["eval"]["policies"]
+    head = "| | L1 | L2 | L3 | L4 | L5 | Avg. Len. |\n|---|---|---|---|---|---|---|"
+    n, seeds = s["eval"]["sequences"], len(s["eval"]["seeds"])
+    lines = [
+        f"# RFTF protocol, preset `{s['preset']}`",
+        "",
+        f"Device: {s['device']} ({s['backend']}); total wall-clock {s['wall_s_total']:.0f} s"
+        + (f" (skipped, done before: {', '.join(s['skipped'])})" if s["skipped"] else "")
+        + ".",
+        f"Evaluation: {n} CALVIN chains in scene {s['eval']['scene']}, {s['eval']['max_steps']} steps per "
+        f"subtask, evaluation phrasings; mean ± std over {seeds} evaluation seeds (one training run each).",
+        "",
+        "## Table 1: generalisation (fine-tuned in A, B, C; evaluated in D)",
+        "",
+        head,
+        _row("base policy (BC on ABC)", ev["base"]),
+        _row("RFTF (ABC)", ev["ppo-ABC-dense"]),
+        "",
+        "## Table 2: adaptation (evaluated in D)",
+        "",
+        head,
+        _row("no fine-tuning", ev["base"]),
+        _row("RFTF in ABC", ev["ppo-ABC-dense"]),
+        _row("RFTF in D", ev["ppo-D-dense"]),
+        "",
+        "## Table 3: temporal-feedback (dense) vs sparse success reward",
+        "",
+        head,
+        _row("ABC, sparse", ev["ppo-ABC-sparse"]),
+        _row("ABC, RFTF", ev["ppo-ABC-dense"]),
+        _row("D, sparse", ev["ppo-D-sparse"]),
+        _row("D, RFTF", ev["ppo-D-dense"]),
+        "",
+        "## Value model",
+        "",
+        "| epoch | val ordering accuracy (ABC) | val Spearman |",
+        "|---|---|---|",
+    ]
+    lines += [
+        f"| {e['epoch']} | {e['ordering_accuracy']:.3f} | {e['spearman']:.3f} |" for e in s["value"]["epochs"]
+    ]
+    chk = s["value"]["check"]
+    lines += [
+        "",
+        f"Final model: ordering accuracy {chk['ABC-val']['ordering_accuracy']:.3f} on ABC validation "
+        f"({chk['ABC-val']['episodes']} episodes), {chk['D']['ordering_accuracy']:.3f} on scene D "
+        f"demonstrations ({chk['D']['episodes']} episodes, never trained on).",
+        "",
+        "## Fine-tuning",
+        "",
+        "| run | episodes | wall (s) | success at first / last iteration | last KL |",
+        "|---|---|---|---|---|",
+    ]
+    for name in (f"ppo-{a}-{b}" for a, b in PPO_RUNS):
+        curve = s["finetune"]["curves"].get(name) or []
+        res = s["finetune"].get(name)
+        if curve and res:
+            lines.append(
+                f"| {name} | {res['episodes']} | {res['wall_s']} | {curve[0]['success_rate']:.3f} / "
+                f"{curve[-1]['success_rate']:.3f} | {curve[-1]['kl']:.4f} |"
+            )
+    if s["single_task"]:
+        lines += [
+            "",
+            "## Single-task success (mean over tasks)",
+            "",
+            "| policy | scenes | phrasings | success |",
+            "|---|---|---|---|",
+        ]
+        for k, v in s["single_task"].items():
+            lines.append(f"| {k} | {v['scenes']} | {v['phrasings']} | {v['mean_task_success']:.3f} |")
+    lines += ["", "## Demonstrations", ""]
+    for k, v in s["demos"].items():
+        lines.append(
+            f"- {k}: {v['episodes']} episodes, {v['steps']} steps, expert success {v['expert_success']:.3f}"
+        )
+    lines += ["", "## Wall-clock per step (s)", "", "| step | wall (s) |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in s["wall_s"].items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The paper preset on the GPU machine, in parts that fit one device call each (`run` tool, $OUT set).
+#   UNTIL=value-check bash scripts/gpu_paper.sh     # part 1: demos, base policies, value model
+#   bash scripts/gpu_paper.sh                       # part 2: fine-tuning and evaluation (continues)
+# A part restores what the previous one packed (carry/paper_state.tar*, put there from its $OUT) and
+# packs the stamps, summaries, metrics and the latest checkpoints into $OUT again, in parts below the
+# 16 MiB a returned file may have.
+set -uo pipefail
+export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
+RES=results/paper
+if ls carry/paper_state.tar.part* >/dev/null 2>&1; then
+  cat carry/paper_state.tar.part* | tar xf - && echo "restored $(ls $RES/stages | wc -l) stamps"
+fi
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+timeout "${BUDGET:-520}" python train.py --stage all --preset paper ${UNTIL:+--until "$UNTIL"} 2>&1 \
+  | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
+echo "exit ${PIPESTATUS[0]}"; tail -n 40 "$OUT/paper.log"
+# only the newest checkpoint of each run travels back (the datasets stay: the later parts don't read them)
+keep=$(for d in $RES/bc $RES/bc-k* $RES/value $RES/ppo/*-*; do
+  [ -d "$d" ] && ls -d "$d"/[0-9]* 2>/dev/null | sort -V | tail -n 1; done)
+tar cf - $RES/stages $RES/*.json $RES/*.md $RES/*.jsonl $RES/ppo/*.jsonl $(for k in $keep; do echo "$k" "$(dirname "$k")/config.json"; done) 2>/dev/null \
+  | split -b 15m - "$OUT/paper_state.tar.part"
+ls -la "$OUT"

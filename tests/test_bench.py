@@ -1,0 +1,131 @@
+"""The benchmark harness (bench/): summaries, minibatch choice, the job runner's gate, the SVG plot, and
+two cheap benchmarks at 2 envs x 2 steps with the tiny model. The rollout and iteration benchmarks
+compile MJX for about a minute on a CPU; they run with RFTF_BENCH_SLOW=1."""
+
+import json
+import os
+import sys
+import textwrap
+import xml.dom.minidom
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+sys.path.insert(0, str(BENCH))
+
+import benchlib  # noqa: E402
+import pipeline  # noqa: E402
+import plot  # noqa: E402
+
+ROW_KEYS = {
+    "what",
+    "num_envs",
+    "horizon",
+    "lower_s",
+    "compile_s",
+    "first_call_s",
+    "steady_s",
+    "best_s",
+    "env_steps",
+    "env_steps_per_s",
+    "compile_overhead_s",
+    "memory_planned",
+    "memory_stats",
+    "compile_events",
+}
+
+
+def row(what, num_envs, rate, best_s, memory):
+    return {"what": what, "num_envs": num_envs, "horizon": 10, "env_steps_per_s": rate, "best_s": best_s,
+            "compile_s": 1.0, "memory_planned": memory}  # fmt: skip
+
+
+def fake_rows():
+    rows = []
+    for what, rate in (("physics", 1000.0), ("env", 900.0), ("rollout", 850.0), ("value", 50000.0)):
+        rows.append(row(what, 8, rate, 80 / rate, {"planned_peak_bytes": 2e9}))
+    rows.append(row("iteration", 8, 700.0, 80 / 700, None))
+    for b, rate in ((16, 1500.0), (32, 1800.0)):
+        rows.append(row("physics", b, rate, 1.0, None))
+    return rows
+
+
+def test_summary_ratios_goal_and_curves():
+    s = pipeline.summarize(fake_rows())
+    g = s["by_size"]["8x10"]
+    assert g["ratio_to_physics"] == {"env": 0.9, "rollout": 0.85, "value": 50.0, "iteration": 0.7}
+    assert g["goal_iteration_vs_physics"] == {"target": 0.75, "ratio": 0.7, "met": False}
+    split = g["iteration_split"]
+    rest = split["rest_s (logp old/ref, PPO updates, rewards)"]
+    assert rest == pytest.approx(80 / 700 - 80 / 850 - 80 / 50000, abs=1e-4)
+    assert g["planned_peak_gb"] == {w: 2.0 for w in ("physics", "env", "rollout", "value")}
+    assert s["curves"]["horizon_10"]["physics"] == [[8, 1000.0], [16, 1500.0], [32, 1800.0]]
+    assert "goal_iteration_vs_physics" not in s["by_size"]["16x10"]
+
+
+def test_minibatches_divide_the_steps():
+    assert pipeline.minibatches_for(4096 * 100, 4, None) == 4
+    assert pipeline.minibatches_for(6, 4, None) == 3  # largest divisor below the default
+    assert pipeline.minibatches_for(32768 * 25, 4, 102400) == 8
+    m = pipeline.minibatches_for(1000 * 360, 4, 50000)
+    assert (1000 * 360) % m == 0 and 1000 * 360 / m <= 50000
+
+
+def test_svg_plot_is_valid(tmp_path):
+    rows = fake_rows()
+    result = {"meta": {"device_kind": "test"}, "rows": rows, "summary": pipeline.summarize(rows)}
+    out = tmp_path / "scaling.svg"
+    plot.plot_svg(result, out)
+    xml.dom.minidom.parse(str(out))
+    assert out.read_text().count("<polyline") == 1  # physics has 3 sizes; the others one point each
+
+
+def test_runner_gates_orders_and_skips(tmp_path):
+    """Jobs compile together, then run one at a time in order; after the deadline they are skipped."""
+    script = tmp_path / "job.py"
+    script.write_text(
+        textwrap.dedent(
+            f"""
+            import json, os, sys, time
+            sys.path.insert(0, {str(BENCH)!r})
+            import benchlib
+            print("to the log, not the protocol")
+            benchlib.gate()
+            with open(sys.argv[1], "w") as f:
+                json.dump({{"t": time.time(), "gated": os.environ.get("BENCH_GATE")}}, f)
+            time.sleep(float(sys.argv[2]))
+            """
+        )
+    )
+    outs = [str(tmp_path / f"j{i}.json") for i in range(3)]
+    jobs = [benchlib.Job(f"j{i}", [str(script), out, "0.3"], out) for i, out in enumerate(outs)]
+    st = benchlib.run_jobs(jobs, log_dir=str(tmp_path / "logs"), parallel=True)
+    assert [s["state"] for s in st] == ["ok"] * 3
+    times = [json.loads(Path(j.out).read_text())["t"] for j in jobs]
+    assert times == sorted(times) and times[2] - times[0] >= 0.5  # one after another
+    assert "to the log" in (tmp_path / "logs" / "j0.log").read_text()
+    late = benchlib.run_jobs(jobs[:1], log_dir=str(tmp_path / "logs2"), parallel=True, deadline_s=-1.0)
+    assert late[0]["state"] == "skipped"
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    return pipeline.make_ctx("ABCD", tiny=True)
+
+
+@pytest.mark.parametrize("what", ["physics", "value"])
+def test_cheap_benchmarks_give_full_rows(ctx, what):
+    row = pipeline.bench_one(ctx, what, 2, 2, {"reps": 1, "max_timed_s": 5.0})
+    assert ROW_KEYS <= set(row) and row["finite"]
+    assert row["env_steps"] == 4 and row["env_steps_per_s"] > 0
+    assert row["memory_planned"]["planned_peak_bytes"] > 0
+    assert row["compile_events"]["backend_compiles"] >= 1
+
+
+@pytest.mark.skipif(os.environ.get("RFTF_BENCH_SLOW") != "1", reason="compiles MJX rollouts (~1 min)")
+@pytest.mark.parametrize("what", ["env", "rollout", "iteration"])
+def test_rollout_and_iteration_benchmarks(ctx, what):
+    row = pipeline.bench_one(ctx, what, 2, 2, {"reps": 1, "max_timed_s": 5.0})
+    assert ROW_KEYS <= set(row) and row["finite"]
+    assert 1 <= row["env_steps"] <= 4

@@ -1,0 +1,140 @@
+"""The protocol driver: steps run once per config, reruns skip, changed configs stop loudly."""
+
+import json
+
+import numpy as np
+import pytest
+
+from rftf_jax import evaluate, pipeline
+from rftf_jax.tasks import instructions, symbolic
+
+
+def test_a_step_runs_once_and_a_rerun_skips_it(tmp_path):
+    calls = []
+
+    def work():
+        calls.append(1)
+        return {"value": np.float32(2.5)}
+
+    r = pipeline.Runner(tmp_path, progress=False)
+    assert r.step("a", {"n": 1}, work) == {"value": 2.5}
+    r.step("b", {"m": 2}, lambda: calls.append(2) or {"ok": True}, deps=("a",))
+    stamp = json.loads((tmp_path / "stages" / "a.json").read_text())
+    assert stamp["result"] == {"value": 2.5} and stamp["config"] == {"n": 1}
+
+    again = pipeline.Runner(tmp_path, progress=False)
+    assert again.step("a", {"n": 1}, work) == {"value": 2.5}
+    assert again.step("b", {"m": 2}, lambda: pytest.fail("b ran twice"), deps=("a",)) == {"ok": True}
+    assert calls == [1, 2] and again.skipped == ["a", "b"]
+
+
+def test_a_changed_config_or_input_stops_with_the_stamp_named(tmp_path):
+    r = pipeline.Runner(tmp_path, progress=False)
+    r.step("a", {"n": 1}, lambda: 1)
+    r.step("b", {}, lambda: 2, deps=("a",))
+    with pytest.raises(pipeline.StageConfigError, match="a.json"):
+        pipeline.Runner(tmp_path, progress=False).step("a", {"n": 2}, lambda: 1)
+    # same own config, but its input was made differently: must not be reused either
+    other = tmp_path / "other"
+    r2 = pipeline.Runner(other, progress=False)
+    r2.step("a", {"n": 1}, lambda: 1)
+    r2.step("b", {}, lambda: 2, deps=("a",))
+    (other / "stages" / "a.json").unlink()
+    r3 = pipeline.Runner(other, progress=False)
+    r3.step("a", {"n": 3}, lambda: 1)
+    with pytest.raises(pipeline.StageConfigError, match="b.json"):
+        r3.step("b", {}, lambda: 2, deps=("a",))
+
+
+def test_presets():
+    with pytest.raises(ValueError, match="unknown preset"):
+        pipeline.get_preset("huge")
+    tiny = pipeline.get_preset("tiny", seed=3)
+    assert tiny.bc.seed == 3 and tiny.value.seed == 3
+    assert tiny.bc.model == tiny.value.model  # the value model starts from the base policy's weights
+    paper = pipeline.get_preset("paper")
+    assert paper.eval_sequences == 1000 and paper.eval_seeds == (0, 1, 2) and paper.eval_max_steps == 360
+    assert paper.ppo.eta_success == 0.25 and paper.ppo.eta_failure == 1.0
+    for p in (tiny, paper):
+        assert (p.ppo.num_envs * p.ppo.horizon) % p.ppo.minibatches == 0
+
+
+def test_task_setups_cover_every_startable_task():
+    import jax
+
+    table = np.asarray(symbolic.initial_applicability_table())
+    codes = np.asarray(symbolic.initial_state_codes())
+    sc, init, task, phr = (np.asarray(x) for x in evaluate.task_setups(jax.random.PRNGKey(0), 3, [0, 2]))
+    startable = [t for t in range(symbolic.NUM_TASKS) if table[:, t].any()]
+    assert sorted(set(task)) == startable and len(task) == 3 * len(startable)
+    assert set(sc) <= {0, 2}
+    row = {tuple(c): i for i, c in enumerate(codes)}
+    assert all(table[row[tuple(c)], t] for c, t in zip(init, task, strict=True))
+    eval_ids, _ = instructions.phrasing_index("eval")
+    assert all(p in eval_ids[t] for p, t in zip(phr, task, strict=True))
+    with pytest.raises(ValueError, match="place_in_slider"):
+        evaluate.task_setups(
+            jax.random.PRNGKey(0), 1, [3], tasks=[symbolic.TASK_NAMES.index("place_in_slider")]
+        )
+
+
+def test_summary_markdown_has_the_papers_tables():
+    lv = {k: {"mean": 0.5, "std": 0.1} for k in pipeline.LEVELS}
+    summary = {
+        "preset": "x", "device": "cpu", "backend": "cpu", "wall_s_total": 1.0, "skipped": [],
+        "wall_s": {"bc": 1.0},
+        "eval": {"scene": "D", "sequences": 2, "seeds": [0, 1], "max_steps": 5,
+                 "policies": {n: lv for n in ["base"] + [f"ppo-{a}-{b}" for a, b in pipeline.PPO_RUNS]}},
+        "value": {"epochs": [{"epoch": 1, "ordering_accuracy": 0.9, "spearman": 0.8}],
+                  "check": {"ABC-val": {"ordering_accuracy": 0.9, "episodes": 2},
+                            "D": {"ordering_accuracy": 0.8, "episodes": 3}}},
+        "finetune": {"curves": {}}, "single_task": {}, "demos": {},
+    }  # fmt: skip
+    md = pipeline.render_markdown(summary)
+    for title in ("Table 1", "Table 2", "Table 3", "RFTF in D", "D, sparse", "0.500 ± 0.100"):
+        assert title in md
+
+
+def micro_preset() -> pipeline.Preset:
+    from rftf_jax import bc, finetune, models, value_train
+
+    m = models.ModelConfig.tiny()
+    return pipeline.Preset(
+        demo_episodes=8,
+        demo_episodes_d=2,
+        demo_batch=8,
+        demo_horizon=150,
+        demo_chains=False,
+        bc=bc.BCConfig(batch=8, steps=3, save_every=3, model=m),
+        bc_budgets=(1,),
+        value=value_train.ValueTrainConfig(windows=2, window=3, epochs=1, steps_per_epoch=2, model=m),
+        ppo=finetune.FinetuneConfig(num_envs=2, horizon=4, minibatches=2, epochs=1),
+        ppo_episodes=2,
+        eval_sequences=2,
+        eval_seeds=(0, 1),
+        eval_max_steps=3,
+        task_episodes=1,
+    )
+
+
+def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
+    """The pipeline's core at the smallest size: every step runs, the summary holds the paper's tables,
+    and running the same command again redoes nothing."""
+    out = tmp_path / "micro"
+    s = pipeline.run("micro", out=out, preset=micro_preset(), progress=False)
+    assert not s["skipped"]
+    assert list(s["wall_s"]) == pipeline.step_names(micro_preset())  # every step, in order
+    for name in ["base"] + [f"ppo-{a}-{b}" for a, b in pipeline.PPO_RUNS]:
+        res = s["eval"]["policies"][name]
+        assert len(res["per_seed"]) == 2 and all(r["num_chains"] == 2 for r in res["per_seed"])
+        assert 0.0 <= res["avg_len"]["mean"] <= 5.0
+    assert set(s["single_task"]) >= {"bc-all-D", "bc-all-ABC", "bc-k1-D", "ppo-D-dense-D"}
+    assert s["single_task"]["bc-all-D"]["episodes"] == pipeline._num_startable()
+    assert s["finetune"]["curves"]["ppo-D-sparse"][0]["episodes"] == 2
+    assert "D" in s["value"]["check"] and (out / "summary.md").read_text().startswith("# RFTF protocol")
+    again = pipeline.run("micro", out=out, preset=micro_preset(), progress=False)
+    assert set(again["skipped"]) == set(s["wall_s"]) and again["eval"] == s["eval"]
+    stopped = pipeline.run("micro", out=out, preset=micro_preset(), progress=False, until="value")
+    assert stopped["stopped_after"] == "value"
+    with pytest.raises(ValueError, match="unknown step"):
+        pipeline.run("micro", out=out, preset=micro_preset(), progress=False, until="valu")

@@ -27,6 +27,7 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", default="ABCD")
     p.add_argument("--max-steps", type=int, default=360)
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
+    p.add_argument("--tasks", nargs="+", default=None, help="task names (default: every startable one)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
@@ -45,10 +46,16 @@ def main(argv=None) -> int:
     bad = [s for s in args.scenes if s not in layouts.SCENES]
     if bad or not args.scenes:
         p.error(f"--scenes must be letters of {layouts.SCENES}, got {args.scenes!r}")
+    tasks = None
+    if args.tasks:
+        unknown = [t for t in args.tasks if t not in symbolic.TASK_IDS]
+        if unknown:
+            p.error(f"unknown tasks {unknown}")
+        tasks = [symbolic.TASK_IDS[t] for t in args.tasks]
     env = make_env(args.scenes, impl=args.impl)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), len(args.scenes) + 1)
     parts = [
-        evaluate.task_setups(k, args.episodes, [PlaytableEnv.scene_id(s)], split="eval")
+        evaluate.task_setups(k, args.episodes, [PlaytableEnv.scene_id(s)], tasks, split="eval")
         for k, s in zip(keys[1:], args.scenes, strict=True)
     ]
     setups = [jnp.concatenate(x) for x in zip(*parts, strict=True)]

@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     for _ in range(iterations):
         t0 = time.perf_counter()
         state, metrics = compiled(state)
-        m = {k: float(v) for k, v in metrics.items()}  # waits for the iteration
+        m = finetune.scalars(metrics)  # waits for the iteration
         state = finetune.adapt_kl(state, m["kl"], cfg)
         m["iteration_s"] = round(time.perf_counter() - t0, 3)
         rows.append(m)

@@ -276,8 +276,8 @@ def bench_one(ctx: Ctx, what: str, num_envs: int, horizon: int, opts: dict) -> d
             count=lambda out: int(out[1]["env_steps"]),
             next_args=lambda out, a: (out[0],),
             check=lambda out: {
-                "metrics": {k: float(v) for k, v in out[1].items()},
-                "finite": bool(all(np.isfinite(float(v)) for v in out[1].values())),
+                "metrics": finetune.scalars(out[1]),
+                "finite": bool(all(np.isfinite(v) for v in finetune.scalars(out[1]).values())),
                 "computed_env_steps": n,
             },
             **timing,

@@ -67,7 +67,7 @@ class DemoConfig:
     seed: int = 0
     val_fraction: float = 0.1
     impl: str | None = None
-    settle_steps: int = 3
+    settle_steps: int = rollout.SETTLE_STEPS
     chains: bool = True
     start_steps: tuple[int, int] = (150, 250)
 
@@ -169,7 +169,15 @@ class DemoRunner:
     runs a batch with the class its longest prefix needs (`cfg.start_steps`).
     """
 
-    def __init__(self, env, expert_init, expert_act, horizon: int, start_steps=(150, 250), settle_steps=3):
+    def __init__(
+        self,
+        env,
+        expert_init,
+        expert_act,
+        horizon: int,
+        start_steps=(150, 250),
+        settle_steps=rollout.SETTLE_STEPS,
+    ):
         self.env, self.init, self.act, self.horizon = env, expert_init, expert_act, horizon
         self.start_steps = tuple(start_steps)
         self.settle_steps = settle_steps

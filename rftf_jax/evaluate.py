@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from rftf_jax import rollout
 from rftf_jax.envs.playtable import EnvState, PlaytableEnv, SceneInfo, where_state
 from rftf_jax.rollout import PolicyAct, PolicyInit
 from rftf_jax.tasks import chains, instructions, rules, symbolic
@@ -128,7 +129,9 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
     def start(params, key, scene_id, codes, tasks, length, phrasings):
         init, _ = policy_fn(params)
         k_reset, k_phr, k_init = jax.random.split(key, 3)
-        s0 = env.reset(k_reset, scene_id, codes)
+        # settled as in demonstrations and fine-tuning: the rules that ask what a block touched at the
+        # start (lift, push) cannot hold against the unsettled reset state (`rollout.settle`)
+        s0 = rollout.settle(env, env.reset(k_reset, scene_id, codes), rollout.SETTLE_STEPS)
         sampled = instructions.sample_phrasing_ids(k_phr, tasks, eval_ids, eval_counts)
         phrasings = jnp.where(phrasings < 0, sampled, phrasings)
         return ChainState(

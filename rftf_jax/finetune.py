@@ -21,6 +21,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -28,6 +29,8 @@ from rftf_jax import distributions, models, parallel, ppo, rewards, rollout
 from rftf_jax.envs import layouts
 from rftf_jax.envs.playtable import PlaytableEnv
 from rftf_jax.tasks import instructions, symbolic
+
+EXAMPLES = 4  # episodes of each outcome whose values an iteration returns for plots
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +101,10 @@ def make_train_iteration(
     env: PlaytableEnv, cfg: FinetuneConfig, mcfg: models.ModelConfig, scene_ids, mesh=None
 ):
     """The compiled iteration for one env, config and model: (FinetuneState) -> (FinetuneState, metrics).
+
+    metrics: scalars (`scalars(metrics)` gives them as floats) and "examples", the raw values [2k, T+1]
+    with valid [2k, T+1], success [2k] and task [2k] of up to k = EXAMPLES episodes that succeeded
+    followed by as many that failed (fewer of a kind show as the other kind's flag).
 
     scene_ids: the global scene ids to fine-tune in (e.g. [3] for D, [0, 1, 2] for ABC).
 
@@ -197,6 +204,8 @@ def make_train_iteration(
             epoch, (state.params, state.opt_state), jax.random.split(k_ppo, cfg.epochs)
         )
         valid_states = eps.valid.sum()
+        k = max(1, min(EXAMPLES, cfg.num_envs // 2))
+        examples = jnp.concatenate([jnp.argsort(~eps.success)[:k], jnp.argsort(eps.success)[:k]])
         metrics = {
             "success_rate": eps.success.mean(),
             "episode_length": eps.length.mean(),
@@ -207,6 +216,13 @@ def make_train_iteration(
             "loss": loss[-1].mean(),
             "kl": kl[-1].mean(),
             "clip_fraction": clip[-1].mean(),
+            # A few episodes' raw values for plots (Figure 4): up to k that succeeded, then k that failed.
+            "examples": {
+                "values": values[examples],
+                "valid": eps.valid[examples],
+                "success": eps.success[examples],
+                "task": task[examples],
+            },
         }
         new = state.replace(params=params, opt_state=opt_state, key=key, iteration=state.iteration + 1)
         return new, metrics
@@ -227,6 +243,11 @@ def make_train_iteration(
 _JITTED: dict = {}
 
 
+def scalars(metrics: dict) -> dict[str, float]:
+    """The scalar metrics of an iteration as Python floats (waits for the iteration)."""
+    return {k: float(v) for k, v in metrics.items() if k != "examples"}
+
+
 def scene_weights(scene_ids, num_scenes: int = len(layouts.SCENES)) -> jax.Array:
     """[num_scenes] float32 sampling weights, uniform over `scene_ids` (global ids, A=0 .. D=3)."""
     ids = [int(i) for i in scene_ids]
@@ -245,11 +266,30 @@ class _Iteration:
     def __call__(self, state: FinetuneState):
         return self.jitted(state, self.weights, self.dense)
 
-    def lower(self, state: FinetuneState):
-        return self.jitted.lower(state, self.weights, self.dense)
+    def lower(self, state: FinetuneState) -> _Bound:
+        """Ahead-of-time lowering; its `.compile()` is again called as `compiled(state)`."""
+        return _Bound(self.jitted.lower(state, self.weights, self.dense), self.weights, self.dense)
 
     def _cache_size(self) -> int:
         return self.jitted._cache_size()
+
+
+class _Bound:
+    """A jax Lowered or Compiled stage with the scene weights and reward flag bound: `compile()` and
+    `compiled(state)` as `_Iteration` takes them; every other attribute (memory_analysis, as_text,
+    cost_analysis) is the stage's own."""
+
+    def __init__(self, stage, weights: jax.Array, dense: jax.Array):
+        self.stage, self.weights, self.dense = stage, weights, dense
+
+    def compile(self) -> _Bound:
+        return _Bound(self.stage.compile(), self.weights, self.dense)
+
+    def __call__(self, state: FinetuneState):
+        return self.stage(state, self.weights, self.dense)
+
+    def __getattr__(self, name):
+        return getattr(self.stage, name)
 
 
 def adapt_kl(state: FinetuneState, kl: float, cfg: FinetuneConfig) -> FinetuneState:
@@ -298,7 +338,11 @@ def train_ppo(
     for it in range(start, iterations):
         t_it = time.perf_counter()
         state, metrics = step(state)
-        m = {k: float(v) for k, v in metrics.items()}
+        m = scalars(metrics)
+        if it == 0:  # the base policy's own rollouts, scored by the value model (Figure 4)
+            ex = jax.tree.map(lambda x: np.asarray(x).tolist(), metrics["examples"])
+            if parallel.is_main_process():
+                (out_dir.parent / f"{out_dir.name}.value_examples.json").write_text(json.dumps(ex))
         state = adapt_kl(state, m["kl"], cfg)
         m |= {"iteration": it + 1, "episodes": (it + 1) * cfg.num_envs, "kl_coef": float(state.kl_coef),
               "iteration_s": time.perf_counter() - t_it}  # fmt: skip

@@ -67,22 +67,24 @@ class Preset:
 
 
 def _tiny() -> Preset:
+    # About 8 minutes on a 2-core CPU from a cold compilation cache (docs/results.md). Subtasks get
+    # 120 steps, about what the expert needs, so success is possible, if rare for so small a policy.
     m = models.ModelConfig.tiny()
     return Preset(
-        demo_episodes=48,
+        demo_episodes=96,
         demo_episodes_d=16,
         demo_batch=16,
         demo_horizon=120,
         demo_chains=False,
-        bc=bc.BCConfig(batch=64, lr=1e-3, steps=300, save_every=100, model=m),
+        bc=bc.BCConfig(batch=64, lr=1e-3, steps=1000, save_every=500, model=m),
         bc_budgets=(),
         value=value_train.ValueTrainConfig(windows=8, lr=1e-3, epochs=2, steps_per_epoch=50, model=m),
-        ppo=finetune.FinetuneConfig(num_envs=8, horizon=60, lr=1e-4, minibatches=4),
+        ppo=finetune.FinetuneConfig(num_envs=8, horizon=120, lr=1e-4, minibatches=4),
         ppo_episodes=16,
         eval_sequences=8,
         eval_seeds=(0, 1, 2),
-        eval_max_steps=60,
-        task_episodes=0,
+        eval_max_steps=120,
+        task_episodes=1,
     )
 
 
@@ -484,6 +486,14 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             tasks[f"{name}-D"] = single_task(f"tasks-{name}-D", path, EVAL_SCENE, "eval", (name,))
 
     summary = _summary(preset_name, preset, r, root, evals, tasks, ppo_paths, time.perf_counter() - t_start)
+    try:
+        from rftf_jax import plots
+
+        summary["figures"] = plots.plot_run(root)
+    except ImportError as err:  # matplotlib is the optional `plot` extra
+        summary["figures"] = []
+        if progress:
+            print(f"no figures ({err}); pip install -e '.[plot]' and run again to draw them")
     _write_json(root / "summary.json", summary)
     (root / "summary.md").write_text(render_markdown(summary))
     if progress:
@@ -639,6 +649,8 @@ def render_markdown(s: dict) -> str:
         lines.append(
             f"- {k}: {v['episodes']} episodes, {v['steps']} steps, expert success {v['expert_success']:.3f}"
         )
+    if s.get("figures"):
+        lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in s["figures"]]
     lines += ["", "## Wall-clock per step (s)", "", "| step | wall (s) |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in s["wall_s"].items()]
     return "\n".join(lines) + "\n"

@@ -19,11 +19,13 @@ no reset state admits (place_in_slider after lift_X_block_table, unstack_block a
 starting exactly where they start in an evaluation chain. The scan then runs `start_steps + horizon`
 steps; the recorded part is still at most `horizon` actions, shifted to the front of the arrays.
 
-Settling (optional, `settle_steps`): `PlaytableEnv.reset` spawns the blocks 1 mm above their surfaces,
-so no contact sensor fires in the reset state, and every rule that asks what a block touched at the
-start (lift, push, push_into_drawer, and the prefix tasks' lifts) can never hold against it. With
+Settling (`settle_steps`, default SETTLE_STEPS): `PlaytableEnv.reset` spawns the blocks 1 mm above
+their surfaces, so no contact sensor fires in the reset state, and every rule that asks what a block
+touched at the start (lift, push, push_into_drawer, and the prefix tasks' lifts) can never hold
+against it. With
 `settle_steps = n > 0` the env first takes n resting steps (no motion, gripper open), unrecorded, and
 the settled state is the episode's s_0 and the rules' start state (its `step` counter is reset to 0).
+Every consumer (demonstrations, fine-tuning rollouts, `evaluate`) settles by the same SETTLE_STEPS.
 """
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ from flax import struct
 
 from rftf_jax.envs.playtable import EnvState, PlaytableEnv, where_state
 from rftf_jax.tasks import instructions, rules
+
+# Resting steps after a reset (see the module docstring): 3 control steps let the blocks fall their
+# 1 mm and touch their surfaces, so the start state's contacts are those of a resting scene.
+SETTLE_STEPS = 3
 
 PolicyInit = Callable[[jax.Array, jax.Array, EnvState], Any]
 PolicyAct = Callable[[jax.Array, jax.Array, jax.Array, EnvState, Any], tuple[jax.Array, Any]]
@@ -90,7 +96,7 @@ def episode(
     prefix_task_ids: jax.Array | None = None,
     prefix_phrasing_ids: jax.Array | None = None,
     start_steps: int = 0,
-    settle_steps: int = 0,
+    settle_steps: int = SETTLE_STEPS,
 ) -> tuple[Episodes, EnvState]:
     """One episode of one env (unbatched; `rollout` vmaps it). Returns the episode's arrays (without
     the batch axis) and the final env state.
@@ -248,7 +254,7 @@ def rollout(
     prefix_task_ids: jax.Array | None = None,
     prefix_phrasing_ids: jax.Array | None = None,
     start_steps: int = 0,
-    settle_steps: int = 0,
+    settle_steps: int = SETTLE_STEPS,
 ) -> tuple[Episodes, EnvState]:
     """B episodes at once: scene_ids, task_ids, phrasing_ids [B] int32, init_codes [B, 8] int32;
     optionally prefix_task_ids (and prefix_phrasing_ids) [B, K] int32 (see `episode`).
@@ -271,7 +277,7 @@ def make_rollout(
     act: PolicyAct,
     horizon: int,
     start_steps: int = 0,
-    settle_steps: int = 0,
+    settle_steps: int = SETTLE_STEPS,
 ):
     """`rollout` jitted for one env, policy and horizon: (key, scene_ids, init_codes, task_ids,
     phrasing_ids[, prefix_task_ids[, prefix_phrasing_ids]]) -> (Episodes, final EnvState).

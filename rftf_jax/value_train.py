@@ -70,6 +70,9 @@ def make_train_step(cfg: ValueTrainConfig, tx: optax.GradientTransformation, tab
     return step
 
 
+LOG_EVERY = 10  # steps between rows of <out>.train.jsonl
+
+
 def make_episode_scorer(cfg: ValueTrainConfig, table: jax.Array, max_frames: int):
     """(params, episode dict, phrasing) -> values [L+1] for one whole episode, padded to `max_frames`
     so that one compilation serves every episode."""
@@ -141,6 +144,7 @@ def train_value(
     run_config = {"stage": "value", "data": str(data_path), **dataclasses.asdict(cfg)}
     run_config.pop("epochs")
     out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
     if checkpoint.latest_step(out_dir) is not None:
         state = checkpoint.restore(out_dir, state, config=run_config)
         if progress:
@@ -162,6 +166,9 @@ def train_value(
     for step in range(start, total):
         sampler.reseed(cfg.seed, step)
         params, opt_state, metrics = step_fn(params, opt_state, sampler.sample())
+        if step % LOG_EVERY == 0 or step == total - 1:  # the training curve (the paper's Figure 3)
+            with open(out_dir.parent / f"{out_dir.name}.train.jsonl", "a") as f:
+                f.write(json.dumps({"step": step + 1, **{k: float(v) for k, v in metrics.items()}}) + "\n")
         if progress and (step % 10 == 0 or step == total - 1):
             rate = (step + 1 - start) / (time.perf_counter() - t0)
             print(

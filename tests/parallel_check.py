@@ -46,7 +46,7 @@ def run(env, mesh):
     for it in range(ITERATIONS):
         t_it = time.perf_counter()
         state, metrics = step(state)
-        metrics = {k: float(v) for k, v in metrics.items()}  # waits for the iteration
+        metrics = finetune.scalars(metrics)  # waits for the iteration
         out[f"seconds{it}"] = time.perf_counter() - t_it
         out |= {f"metric{it}/{k}": v for k, v in metrics.items()}
         state = finetune.adapt_kl(state, metrics["kl"], CFG)

@@ -26,13 +26,34 @@ def run():
     history = []
     for _ in range(3):
         state, metrics = step(state)
-        history.append(jax.tree.map(float, metrics))
+        history.append(finetune.scalars(metrics))
         state = finetune.adapt_kl(state, history[-1]["kl"], CFG)
-    return step, state, base, history
+    return step, state, base, history, jax.tree.map(np.asarray, metrics["examples"])
+
+
+def test_examples_hold_the_values_of_both_outcomes_first_successes(run):
+    *_, ex = run
+    k = max(1, min(finetune.EXAMPLES, CFG.num_envs // 2))
+    assert ex["values"].shape == ex["valid"].shape == (2 * k, CFG.horizon + 1)
+    assert ex["success"].shape == ex["task"].shape == (2 * k,)
+    assert ex["valid"][:, 0].all() and np.isfinite(ex["values"]).all()
+    # successes (if any) come first, failures (if any) last
+    assert not (ex["success"][k:].any() and not ex["success"][:k].all())
+
+
+def test_ahead_of_time_compile_is_called_like_the_iteration(run):
+    """bench/ compiles the iteration ahead of time (`step.lower(state).compile()`) and calls the
+    result with the state alone, as the jitted iteration is called."""
+    step, state, *_ = run
+    copy = lambda: jax.tree.map(jnp.array, state)  # noqa: E731  (the iteration donates its state)
+    compiled = step.lower(copy()).compile()
+    assert compiled.memory_analysis() is not None
+    (_, m_aot), (_, m_jit) = compiled(copy()), step(copy())
+    np.testing.assert_allclose(finetune.scalars(m_aot)["loss"], finetune.scalars(m_jit)["loss"], rtol=1e-5)
 
 
 def test_iterations_run_and_report(run):
-    _, state, _, history = run
+    _, state, _, history, _ = run
     assert int(state.iteration) == 3
     for m in history:
         assert all(np.isfinite(v) for v in m.values()), m
@@ -40,12 +61,12 @@ def test_iterations_run_and_report(run):
 
 
 def test_compiles_once(run):
-    step, _, _, _ = run
+    step, *_ = run
     assert step._cache_size() == 1
 
 
 def test_only_the_action_head_changes(run):
-    _, state, base, _ = run
+    _, state, base, *_ = run
     for group in ("encoders", "backbone"):
         for a, b in zip(jax.tree.leaves(state.params[group]), jax.tree.leaves(base[group]), strict=True):
             np.testing.assert_array_equal(np.asarray(a), b)

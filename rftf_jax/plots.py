@@ -1,0 +1,152 @@
+"""Figures of a protocol run as PNG (matplotlib, the `plot` extra): the value model's training (the
+paper's Figure 3), value curves over an episode's time (Figure 4), and the fine-tuning curves.
+
+    from rftf_jax import plots
+    plots.plot_run("results/tiny")      # -> the paths written under results/tiny/figures/
+
+Each figure is read from the files a run leaves (`rftf_jax.pipeline`): `value.train.jsonl` and
+`value.metrics.jsonl` (value training), `stages/value-check.json` (expert episodes' values),
+`ppo/<run>.value_examples.json` (the base policy's first rollouts of a fine-tuning run, scored by the
+value model) and `ppo/<run>.metrics.jsonl` (fine-tuning). A figure whose inputs are missing is skipped.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only: no display on servers and CI
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def normalized(values, valid=None) -> np.ndarray:
+    """Min-max over the valid entries to [0, 1] (zeros when constant), as the reward shaping does;
+    invalid entries become NaN so plots leave them out."""
+    v = np.asarray(values, np.float64)
+    m = np.ones(v.shape, bool) if valid is None else np.asarray(valid, bool)
+    lo, hi = v[m].min(), v[m].max()
+    out = (v - lo) / (hi - lo) if hi > lo else np.zeros_like(v)
+    return np.where(m, out, np.nan)
+
+
+def value_training(train_rows: list[dict], epoch_rows: list[dict], path) -> Path:
+    """Loss and pairwise ordering accuracy over training steps (training windows), with the
+    validation split's ordering accuracy at each epoch's end."""
+    plt = _plt()
+    fig, (ax_l, ax_a) = plt.subplots(1, 2, figsize=(9, 3.2))
+    steps = [r["step"] for r in train_rows]
+    ax_l.plot(steps, [r["loss"] for r in train_rows], color="C0")
+    ax_l.set(xlabel="step", ylabel="temporal ranking loss", title="value model: loss")
+    ax_a.plot(steps, [r["accuracy"] for r in train_rows], color="C0", label="training windows")
+    if epoch_rows:
+        ax_a.plot(
+            [r["step"] for r in epoch_rows],
+            [r["ordering_accuracy"] for r in epoch_rows],
+            "o-",
+            color="C3",
+            label="validation episodes",
+        )
+    ax_a.set(xlabel="step", ylabel="ordering accuracy", title="value model: accuracy", ylim=(0.4, 1.0))
+    ax_a.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def value_curves(expert: dict[str, list[dict]], rollouts: dict[str, dict], path) -> Path:
+    """Normalised value against normalised time: expert episodes per dataset (`expert[label]` rows
+    with "task" and normalised "values"), and policy rollouts (`rollouts[label]` with raw "values",
+    "valid", "success", "task" per episode) drawn solid when they succeeded, dashed when they failed."""
+    from rftf_jax.tasks import symbolic
+
+    plt = _plt()
+    panels = [(f"expert, {k}", "expert", v) for k, v in expert.items() if v]
+    panels += [(f"base policy, {k}", "rollout", v) for k, v in rollouts.items()]
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2), squeeze=False)
+    for ax, (title, kind, rows) in zip(axes[0], panels, strict=True):
+        if kind == "expert":
+            for i, r in enumerate(rows):
+                v = np.asarray(r["values"])
+                ax.plot(np.linspace(0, 1, v.size), v, color=f"C{i}", label=r["task"])
+        else:
+            for i, (v, m, ok, t) in enumerate(
+                zip(rows["values"], rows["valid"], rows["success"], rows["task"], strict=True)
+            ):
+                y = normalized(v, m)
+                n = int(np.sum(m))
+                style = "-" if ok else "--"
+                label = f"{symbolic.TASK_NAMES[int(t)]} ({'success' if ok else 'failure'})"
+                ax.plot(np.linspace(0, 1, n), y[:n], style, color=f"C{i}", label=label)
+        ax.set(
+            title=title, xlabel="time (share of the episode)", ylabel="normalised value", ylim=(-0.05, 1.05)
+        )
+        ax.legend(fontsize=6, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def finetune_curves(curves: dict[str, list[dict]], path) -> Path:
+    """Training success rate and KL to the base policy against fine-tuning episodes, per run."""
+    plt = _plt()
+    fig, (ax_s, ax_k) = plt.subplots(1, 2, figsize=(9, 3.2))
+    for name, rows in curves.items():
+        eps = [r["episodes"] for r in rows]
+        style = "--" if name.endswith("sparse") else "-"
+        ax_s.plot(eps, [r["success_rate"] for r in rows], style, marker=".", label=name)
+        ax_k.plot(eps, [r["kl"] for r in rows], style, marker=".", label=name)
+    ax_s.set(xlabel="episodes", ylabel="success rate (training rollouts)", title="fine-tuning")
+    ax_k.set(xlabel="episodes", ylabel="KL to the base policy", title="fine-tuning: KL")
+    ax_s.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_run(root) -> list[str]:
+    """Every figure whose inputs exist under a run's directory, into `<root>/figures/`; returns the
+    paths written (relative to root)."""
+    root = Path(root)
+    figs = root / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    written = []
+    train = _jsonl(root / "value.train.jsonl")
+    if train:
+        written.append(
+            value_training(train, _jsonl(root / "value.metrics.jsonl"), figs / "value_training.png")
+        )
+    check = root / "stages" / "value-check.json"
+    expert = {}
+    if check.exists():
+        expert = {k: v.get("examples", []) for k, v in json.loads(check.read_text())["result"].items()}
+    rollouts = {}
+    for run in ("ABC-dense", "D-dense"):
+        f = root / "ppo" / f"{run}.value_examples.json"
+        if f.exists():
+            rollouts[run.split("-")[0]] = json.loads(f.read_text())
+    if any(expert.values()) or rollouts:
+        written.append(value_curves(expert, rollouts, figs / "value_curves.png"))
+    curves = {
+        f"ppo-{f.name.removesuffix('.metrics.jsonl')}": _jsonl(f)
+        for f in sorted((root / "ppo").glob("*.metrics.jsonl"))
+    }
+    if any(curves.values()):
+        written.append(finetune_curves(curves, figs / "finetune_curves.png"))
+    return [str(p.relative_to(root)) for p in written]

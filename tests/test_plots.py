@@ -1,0 +1,52 @@
+"""The run's figures are drawn from the files a protocol run leaves (synthetic ones here)."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from rftf_jax import plots  # noqa: E402
+
+
+def _write_run(root):
+    (root / "stages").mkdir(parents=True)
+    (root / "ppo").mkdir()
+    rows = [{"step": s, "loss": 0.7 - s / 1000, "accuracy": 0.5 + s / 500} for s in range(1, 200, 10)]
+    (root / "value.train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    epochs = [{"epoch": 1, "step": 100, "ordering_accuracy": 0.8, "spearman": 0.7}]
+    (root / "value.metrics.jsonl").write_text(json.dumps(epochs[0]) + "\n")
+    examples = [{"episode": 0, "task": "open_drawer", "values": [0.0, 0.4, 1.0]}]
+    check = {"result": {"ABC-val": {"examples": examples}, "D": {"examples": examples}}}
+    (root / "stages" / "value-check.json").write_text(json.dumps(check))
+    ex = {
+        "values": [[0.1, 0.3, 0.2, 0.0], [0.5, 0.1, 0.0, 0.0]],
+        "valid": [[True, True, True, False], [True, True, True, True]],
+        "success": [True, False],
+        "task": [0, 3],
+    }
+    (root / "ppo" / "D-dense.value_examples.json").write_text(json.dumps(ex))
+    for run in ("D-dense", "D-sparse"):
+        m = [{"episodes": 8 * i, "success_rate": 0.1 * i, "kl": 0.01 * i} for i in (1, 2)]
+        (root / "ppo" / f"{run}.metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in m))
+
+
+def test_every_figure_is_written_from_a_runs_files(tmp_path):
+    _write_run(tmp_path)
+    written = plots.plot_run(tmp_path)
+    names = ["value_training", "value_curves", "finetune_curves"]
+    assert written == [f"figures/{n}.png" for n in names]
+    for f in written:
+        assert (tmp_path / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_missing_inputs_skip_their_figure(tmp_path):
+    assert plots.plot_run(tmp_path) == []
+
+
+def test_normalized_ignores_invalid_entries():
+    y = plots.normalized([2.0, 4.0, 3.0, 100.0], [True, True, True, False])
+    np.testing.assert_allclose(y[:3], [0.0, 1.0, 0.5])
+    assert np.isnan(y[3])
+    assert (plots.normalized([1.0, 1.0]) == 0).all()

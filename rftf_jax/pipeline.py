@@ -101,7 +101,9 @@ def _paper() -> Preset:
         demo_chains=True,
         bc=bc.BCConfig(batch=256, lr=3e-4, steps=4000, save_every=4000, model=m),
         bc_budgets=(5, 20),
-        value=value_train.ValueTrainConfig(lr=1e-4, epochs=2, steps_per_epoch=300, model=m),
+        # the paper's value training: 32 windows a step, lr 1e-5, one epoch (one pass over the training
+        # episodes); our dataset is far smaller than CALVIN's, so that is far fewer steps than the paper's
+        value=value_train.ValueTrainConfig(model=m),
         ppo=finetune.FinetuneConfig(num_envs=250, horizon=360, lr=3e-5, minibatches=10),
         ppo_episodes=1000,
         eval_sequences=1000,

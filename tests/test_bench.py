@@ -129,3 +129,17 @@ def test_rollout_and_iteration_benchmarks(ctx, what):
     row = pipeline.bench_one(ctx, what, 2, 2, {"reps": 1, "max_timed_s": 5.0})
     assert ROW_KEYS <= set(row) and row["finite"]
     assert 1 <= row["env_steps"] <= 4
+
+
+def test_finetune_budget_runs_its_ahead_of_time_iteration(tmp_path):
+    """bench/finetune_budget.py end to end at 2 envs x 3 steps: the ahead-of-time compiled iteration is
+    called as the jitted one is (this broke on the GPU once, when the scene set became an argument)."""
+    import subprocess
+
+    out = tmp_path / "budget.json"
+    argv = ["--tiny", "--episodes", "2", "--num-envs", "2", "--horizon", "3", "--out", str(out)]
+    done = subprocess.run([sys.executable, str(BENCH / "finetune_budget.py"), *argv],
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert result["env_steps"] >= 2 and result["end_to_end_s"] > 0

@@ -195,16 +195,19 @@ def _push(grip=CLOSE, yaw=YAW0):
     ]
 
 
-def _fixture(move, approach=(0.0, 0.0, 0.0), retreat=(0.0, 0.0, HOVER)):
-    """Grasp a handle at HANDLE0 (+ approach offset), move it by `move`, let go, back off by `retreat`."""
+def _fixture(move, approach=(0.0, 0.0, 0.0), retreat=(0.0, 0.0, HOVER), speed=0.5, close_steps=10):
+    """Grasp a handle at HANDLE0 (+ approach offset), move it by `move`, let go, back off by `retreat`.
+    `close_steps` of closing before the move and its `speed` cap: see switch_up."""
     ax, ay, az = approach
     mx, my, mz = move
     rx, ry, rz = retreat
     return [
         _wp(HANDLE0, (ax, ay, az + HOVER), yaw=FIXTURE, max_steps=70),
         _wp(HANDLE0, (ax, ay, az), yaw=FIXTURE, speed=0.6, tol=0.006, max_steps=30),
-        _wp(HANDLE0, (0, 0, 0), yaw=FIXTURE, grip=CLOSE, tol=1.0, min_steps=10, max_steps=10),
-        _wp(HANDLE0, (mx, my, mz), yaw=FIXTURE, grip=CLOSE, speed=0.5, tol=0.01, max_steps=60),
+        _wp(
+            HANDLE0, (0, 0, 0), yaw=FIXTURE, grip=CLOSE, tol=1.0, min_steps=close_steps, max_steps=close_steps
+        ),
+        _wp(HANDLE0, (mx, my, mz), yaw=FIXTURE, grip=CLOSE, speed=speed, tol=0.01, max_steps=60),
         _wp(HANDLE0, (mx, my, mz), yaw=FIXTURE, grip=OPEN, tol=1.0, min_steps=12, max_steps=12),
         _wp(HANDLE0, (mx + rx, my + ry, mz + rz), yaw=FIXTURE, max_steps=30),
         _hold(HANDLE0, (mx + rx, my + ry, mz + rz), yaw=FIXTURE),
@@ -242,7 +245,9 @@ PROGRAMS: dict[str, list] = {
     "slider_left": _fixture((-SLIDER_TRAVEL, 0, 0)),
     "slider_right": _fixture((SLIDER_TRAVEL, 0, 0)),
     # the open pads straddle the switch handle in x; backing off towards the robot keeps them off it
-    "switch_up": _fixture((0, 0, SWITCH_TRAVEL), retreat=(0, -0.06, 0)),
+    # Lifting the switch handle at 0.5 after 10 steps of closing slipped it out of the pads after
+    # 1 cm in scenes B and C (0 of 4); closing 16 steps and lifting at half speed: 16 of 16 in A-D.
+    "switch_up": _fixture((0, 0, SWITCH_TRAVEL), retreat=(0, -0.06, 0), speed=0.25, close_steps=16),
     "switch_down": _fixture((0, 0, -SWITCH_TRAVEL), retreat=(0, -0.06, 0)),
     "button": [
         _wp(HANDLE0, (0, 0, HOVER), yaw=YAW0, grip=CLOSE, max_steps=60),

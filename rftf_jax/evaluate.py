@@ -192,9 +192,8 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
         evaluation phrasings; -1 entries are sampled too) let single-task evaluation and padding share
         the compilation."""
         key = jnp.asarray(key)
-        if key.ndim == 2:
+        if key.ndim == 2:  # `begin_with` takes per-chain keys as they are
             k0, key = key, jax.random.fold_in(key[0], 1)
-            lengths = jnp.full(scene_ids.shape, CHAIN_LENGTH, jnp.int32) if lengths is None else lengths
         else:
             k0, key = jax.random.split(key)
         if lengths is None and phrasings is None:
@@ -212,13 +211,14 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
                 jnp.asarray(phrasings, jnp.int32),
             )
         t0 = time.perf_counter()
-        for n in range(int(jnp.max(cs.length))):
+        chunks = int(jnp.max(cs.length))  # one chunk of max_steps per subtask of the longest chain
+        for n in range(chunks):
             key, k = jax.random.split(key)
             cs = chunk(params, cs, k)
             if progress:
                 done = int(jnp.sum(cs.done))
                 print(
-                    f"\r  steps {(n + 1) * max_steps}/{int(jnp.max(cs.length)) * max_steps}  "
+                    f"\r  steps {(n + 1) * max_steps}/{chunks * max_steps}  "
                     f"chains ended {done}/"
                     f"{cs.done.shape[0]}  {time.perf_counter() - t0:.0f} s",
                     end="",

@@ -237,7 +237,7 @@ def make_train_iteration(
             rep = parallel.replicated(mesh)
             jitted = jax.jit(iteration, donate_argnums=0, in_shardings=rep, out_shardings=rep)
         _JITTED[memo_key] = (jitted, env, mesh)  # env and mesh held so their ids stay theirs
-    return _Iteration(_JITTED[memo_key][0], weights, jnp.bool_(cfg.dense))
+    return _Bound(_JITTED[memo_key][0], weights, jnp.bool_(cfg.dense))
 
 
 _JITTED: dict = {}
@@ -256,37 +256,23 @@ def scene_weights(scene_ids, num_scenes: int = len(layouts.SCENES)) -> jax.Array
     return jnp.zeros(num_scenes, jnp.float32).at[jnp.asarray(ids)].set(1.0 / len(set(ids)))
 
 
-class _Iteration:
-    """`iteration(state) -> (state, metrics)`: the jitted program with this run's scene weights and
-    reward flag bound (`lower` and `_cache_size` as on a jitted function)."""
-
-    def __init__(self, jitted, weights: jax.Array, dense: jax.Array):
-        self.jitted, self.weights, self.dense = jitted, weights, dense
-
-    def __call__(self, state: FinetuneState):
-        return self.jitted(state, self.weights, self.dense)
-
-    def lower(self, state: FinetuneState) -> _Bound:
-        """Ahead-of-time lowering; its `.compile()` is again called as `compiled(state)`."""
-        return _Bound(self.jitted.lower(state, self.weights, self.dense), self.weights, self.dense)
-
-    def _cache_size(self) -> int:
-        return self.jitted._cache_size()
-
-
 class _Bound:
-    """A jax Lowered or Compiled stage with the scene weights and reward flag bound: `compile()` and
-    `compiled(state)` as `_Iteration` takes them; every other attribute (memory_analysis, as_text,
-    cost_analysis) is the stage's own."""
+    """A jitted iteration, or its jax Lowered / Compiled stage, with this run's scene weights and
+    reward flag bound: called as `iteration(state)`, and `lower(state)` / `compile()` give the same
+    kind of object again, so ahead-of-time compiled programs are called alike. Every other attribute
+    (`_cache_size`, `memory_analysis`, `as_text`, ...) is the wrapped object's own."""
 
     def __init__(self, stage, weights: jax.Array, dense: jax.Array):
         self.stage, self.weights, self.dense = stage, weights, dense
 
-    def compile(self) -> _Bound:
-        return _Bound(self.stage.compile(), self.weights, self.dense)
-
     def __call__(self, state: FinetuneState):
         return self.stage(state, self.weights, self.dense)
+
+    def lower(self, state: FinetuneState) -> _Bound:
+        return _Bound(self.stage.lower(state, self.weights, self.dense), self.weights, self.dense)
+
+    def compile(self) -> _Bound:
+        return _Bound(self.stage.compile(), self.weights, self.dense)
 
     def __getattr__(self, name):
         return getattr(self.stage, name)

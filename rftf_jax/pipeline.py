@@ -517,18 +517,18 @@ def _embedding_table():
 
 def _value_examples(params, ds, scorer, n: int) -> list[dict]:
     """Per-episode min-max normalised values of the first n successful episodes (any split)."""
+    from rftf_jax import plots
+    from rftf_jax.tasks import symbolic
+
     out = []
     for i in np.flatnonzero(np.asarray(ds.success))[:n]:
         ep = ds.episode(int(i), with_actions=False)
-        v = scorer(params, ep, int(ds.phrasing_ids[i]))
-        span = float(v.max() - v.min())
-        from rftf_jax.tasks import symbolic
-
+        v = plots.normalized(scorer(params, ep, int(ds.phrasing_ids[i])))
         out.append(
             {
                 "episode": int(i),
                 "task": symbolic.TASK_NAMES[int(ds.task_ids[i])],
-                "values": [round(float(x), 4) for x in (v - v.min()) / (span if span > 0 else 1.0)],
+                "values": [round(float(x), 4) for x in v],
             }
         )
     return out

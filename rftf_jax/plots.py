@@ -34,13 +34,13 @@ def _jsonl(path: Path) -> list[dict]:
 
 
 def normalized(values, valid=None) -> np.ndarray:
-    """Min-max over the valid entries to [0, 1] (zeros when constant), as the reward shaping does;
-    invalid entries become NaN so plots leave them out."""
-    v = np.asarray(values, np.float64)
+    """`rewards.normalize_values` (the reward shaping's per-episode min-max to [0, 1]), with invalid
+    entries as NaN so plots leave them out."""
+    from rftf_jax import rewards
+
+    v = np.asarray(values, np.float32)
     m = np.ones(v.shape, bool) if valid is None else np.asarray(valid, bool)
-    lo, hi = v[m].min(), v[m].max()
-    out = (v - lo) / (hi - lo) if hi > lo else np.zeros_like(v)
-    return np.where(m, out, np.nan)
+    return np.where(m, np.asarray(rewards.normalize_values(v, m)), np.nan)
 
 
 def value_training(train_rows: list[dict], epoch_rows: list[dict], path) -> Path:

@@ -118,7 +118,7 @@ def test_scene_set_and_reward_do_not_change_the_program():
     step_d = finetune.make_train_iteration(env, CFG, MCFG, [3])
     sparse = dataclasses.replace(CFG, dense=False)
     step_abc = finetune.make_train_iteration(env, sparse, MCFG, [0, 1, 2])
-    assert step_abc.jitted is step_d.jitted
+    assert step_abc.stage is step_d.stage  # the same jitted function
     # the lowered programs match too, up to the ids MJX Warp gives its FFI calls per registration
     text = lambda step: re.sub(r"call_id = \d+", "", step.lower(state).as_text())  # noqa: E731
     assert text(step_d) == text(step_abc)

@@ -77,8 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     for seed in args.seeds:
         t0 = time.perf_counter()
         print(f"seed {seed}: {args.num_sequences} chains in scene {args.env}")
-        done = np.asarray(run(jax.random.PRNGKey(seed), *setups, progress=True))
-        res = evaluate.summarize(done, np.asarray(setups[2]))
+        done, diverged = run(jax.random.PRNGKey(seed), *setups, progress=True, with_diverged=True)
+        res = evaluate.summarize(np.asarray(done), np.asarray(setups[2]))
+        res["diverged"] = int(np.sum(diverged))  # chains stopped by a non-finite simulation
         res["wall_s"] = round(time.perf_counter() - t0, 1)
         per_seed[str(seed)] = res
     keys = [f"L{k}" for k in range(1, 6)] + ["avg_len"]

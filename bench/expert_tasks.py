@@ -66,11 +66,12 @@ def main(argv=None) -> int:
 
     run = evaluate.make_evaluator(env, experts.expert_init, act, max_steps=args.max_steps)
     t0 = time.perf_counter()
-    done = np.asarray(
-        run(keys[0], scene_ids, codes, tasks, progress=True, lengths=lengths, phrasings=phrasings)
-    )
+    done, diverged = run(
+        keys[0], scene_ids, codes, tasks, progress=True, lengths=lengths, phrasings=phrasings,
+        with_diverged=True,
+    )  # fmt: skip
     run_s = time.perf_counter() - t0
-    success = done >= 1
+    success, diverged = np.asarray(done) >= 1, np.asarray(diverged)
     sid, tid = np.asarray(scene_ids), np.asarray(tasks[:, 0])
     table = {}
     for s in args.scenes:
@@ -81,6 +82,7 @@ def main(argv=None) -> int:
                 "successes": int(success[m].sum()),
                 "episodes": int(m.sum()),
                 "rate": float(success[m].mean()),
+                "diverged": int(diverged[m].sum()),
             }
         table[s] = rows
     result = {

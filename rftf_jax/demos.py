@@ -213,7 +213,8 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
 
     All `cfg.episodes` setups are drawn first and sorted by prefix class, so that batches without
     prefix chains (most) run the plain `horizon`-step rollout and only the others pay for the prefix
-    steps. Episodes whose prefix chain never completed are not written (`prefix_failed`).
+    steps. Episodes whose prefix chain never completed are not written (`prefix_failed`), nor are
+    those whose simulation went non-finite (`diverged`, `EnvState.diverged`).
     """
     scenes = layouts.parse_scenes(cfg.scenes)
     if cfg.episodes < 1 or cfg.batch < 1:
@@ -233,7 +234,8 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
     setups = [a[order] for a in setups]
     n_batches = -(-cfg.episodes // cfg.batch)
     t0 = time.perf_counter()
-    done, written, successes, steps, prefix_failed = 0, 0, 0, 0, 0
+    done, written, successes, steps, prefix_failed, diverged = 0, 0, 0, 0, 0, 0
+    diverged_tasks: dict[str, int] = {}
     config = dataclasses.asdict(cfg) | {"impl": env.impl}
     with data.DatasetWriter(out, val_fraction=cfg.val_fraction, split_seed=cfg.seed, config=config,
                             overwrite=overwrite) as writer:  # fmt: skip
@@ -244,8 +246,12 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
             rows = np.minimum(rows, cfg.episodes - 1)  # the last batch is padded with repeats
             eps = runner(k_run, *(a[rows] for a in setups))
             started = eps.start_step[:keep] >= 0
-            sl = np.flatnonzero(started)
-            prefix_failed += keep - sl.size
+            stable = ~eps.diverged[:keep]
+            sl = np.flatnonzero(started & stable)
+            prefix_failed += int(np.sum(~started))
+            for t in eps.task_id[:keep][started & ~stable]:
+                diverged += 1
+                diverged_tasks[symbolic.TASK_NAMES[t]] = diverged_tasks.get(symbolic.TASK_NAMES[t], 0) + 1
             if sl.size:
                 writer.add_batch(
                     robot_obs=eps.robot_obs[sl],
@@ -268,7 +274,8 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
             rate_ok = successes / max(written, 1)
             print(
                 f"\rbatch {b + 1}/{n_batches}  {written} episodes  success {rate_ok:.1%}  "
-                f"prefix failed {prefix_failed}  {rate:.2f} episodes/s  eta {eta:.0f} s",
+                f"prefix failed {prefix_failed}  diverged {diverged}  {rate:.2f} episodes/s  "
+                f"eta {eta:.0f} s",
                 end="",
                 flush=True,
             )
@@ -281,6 +288,8 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
         "bytes": ds.nbytes,
         "expert_success": successes / max(written, 1),
         "prefix_failed": prefix_failed,
+        "diverged": diverged,
+        "diverged_tasks": diverged_tasks,
         "wall_s": round(time.perf_counter() - t0, 1),
         "impl": env.impl,
         "backend": jax.default_backend(),

@@ -111,8 +111,11 @@ def make_evaluator(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, max_step
     evaluate several checkpoints with one compilation use `make_chain_evaluator`."""
     run = make_chain_evaluator(env, lambda params: (init, act), max_steps)
 
-    def run_chains(key, scene_ids, codes, tasks, progress: bool = False, lengths=None, phrasings=None):
-        return run((), key, scene_ids, codes, tasks, progress, lengths, phrasings)
+    def run_chains(
+        key, scene_ids, codes, tasks, progress: bool = False, lengths=None, phrasings=None,
+        with_diverged: bool = False,
+    ):  # fmt: skip
+        return run((), key, scene_ids, codes, tasks, progress, lengths, phrasings, with_diverged)
 
     return run_chains
 
@@ -153,7 +156,7 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
         task, phrasing = c.tasks[i], c.phrasings[i]
         action, pcarry = act(k_act, task, phrasing, c.env, c.policy)
         nxt = env.step(c.env, action)
-        ok = rules.success(task, c.start_info, nxt.info)
+        ok = rules.success(task, c.start_info, nxt.info) & ~nxt.diverged
         index, steps, done, switched = advance(c.index, c.steps, c.done, ok, max_steps, c.length)
         live = ~c.done
         new_env = where_state(live, nxt, c.env)
@@ -186,11 +189,15 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
         cs, _ = jax.lax.scan(body, cs, jax.random.split(key, max_steps))
         return cs
 
-    def run(params, key, scene_ids, codes, tasks, progress: bool = False, lengths=None, phrasings=None):
+    def run(
+        params, key, scene_ids, codes, tasks, progress: bool = False, lengths=None, phrasings=None,
+        with_diverged: bool = False,
+    ):  # fmt: skip
         """key: one PRNG key, or [N, 2] keys, one per chain, for its reset and phrasings (several
         seeds' replicas in one batch). lengths [N] (default 5) and phrasings [N, 5] (default: sampled
         evaluation phrasings; -1 entries are sampled too) let single-task evaluation and padding share
-        the compilation."""
+        the compilation. with_diverged: return (completed, diverged [N] bool), the chains whose
+        physics went non-finite (they stop there, as at a failure; `EnvState.diverged`)."""
         key = jnp.asarray(key)
         if key.ndim == 2:  # `begin_with` takes per-chain keys as they are
             k0, key = key, jax.random.fold_in(key[0], 1)
@@ -228,7 +235,7 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
                 break
         if progress:
             print()
-        return cs.index
+        return (cs.index, cs.env.diverged) if with_diverged else cs.index
 
     return run
 

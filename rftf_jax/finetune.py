@@ -154,7 +154,11 @@ def make_train_iteration(
         env_keys = jax.random.split(k_roll, cfg.num_envs)
         eps = parallel.map_envs(one_env, mesh)(state.params, env_keys, scenes, codes[idx], task, phrasing)
         eps = shard(eps)
-        obs_all = (eps.robot_obs, eps.scene_obs, eps.layout)  # [B, T+1, d]
+        # [B, T+1, d]; a diverged episode's frames are frozen at its last finite state, and this
+        # zeroes what is non-finite anyway (a reset that failed), so no NaN reaches a gradient
+        obs_all = tuple(
+            jnp.where(jnp.isfinite(x), x, 0.0) for x in (eps.robot_obs, eps.scene_obs, eps.layout)
+        )
         values = models.value_apply(
             state.value_params, shard(models.PolicyInput.flatten_frames(table[phrasing], *obs_all)), mcfg
         )
@@ -164,7 +168,8 @@ def make_train_iteration(
                 v, m, s, cfg.gamma, cfg.lam, cfg.eta_success, cfg.eta_failure, dense=dense
             )
         )(values, eps.valid, eps.success)
-        act_valid = eps.valid[:, :-1] & eps.valid[:, 1:]
+        # diverged episodes stay out of the loss: their failure is the simulator's, not the policy's
+        act_valid = eps.valid[:, :-1] & eps.valid[:, 1:] & ~eps.diverged[:, None]
         obs_act = tuple(x[:, :-1] for x in obs_all)  # frames in which the actions were taken
         x_all = shard(models.PolicyInput.flatten_frames(table[phrasing], *obs_act))
         actions = shard(eps.actions.reshape(n_steps, -1))
@@ -209,6 +214,7 @@ def make_train_iteration(
         metrics = {
             "success_rate": eps.success.mean(),
             "episode_length": eps.length.mean(),
+            "diverged": eps.diverged.mean(),
             "env_steps": eps.length.sum(),
             "mean_value": (values * eps.valid).sum() / valid_states,
             "mean_reward": (rew * act_valid).sum() / jnp.maximum(act_valid.sum(), 1),

@@ -339,7 +339,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             n = int(setups[2].shape[0])
             sc, codes, tk, lengths, phr = evaluate.single_task_chains(*setups, pad_to=n_eval)
             t0 = time.perf_counter()
-            done = chain_eval(
+            done, diverged = chain_eval(
                 params,
                 jax.random.PRNGKey(seed + 18),
                 sc,
@@ -348,9 +348,16 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
                 progress=progress,
                 lengths=lengths,
                 phrasings=phr,
+                with_diverged=True,
             )
             out = evaluate.summarize_tasks(np.asarray(done)[:n] >= 1, setups[2])
-            return out | {"scenes": scenes, "phrasings": split, "wall_s": round(time.perf_counter() - t0, 1)}
+            wall = round(time.perf_counter() - t0, 1)
+            return out | {
+                "scenes": scenes,
+                "phrasings": split,
+                "diverged": int(np.sum(np.asarray(diverged)[:n])),
+                "wall_s": wall,
+            }
 
         cfg = {
             "episodes_per_task": preset.task_episodes,
@@ -396,14 +403,17 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             t0 = time.perf_counter()
             if progress:
                 print(f"  {label}: {reps} x {preset.eval_sequences} chains in {EVAL_SCENE}")
-            done = np.asarray(
-                chain_eval(params, keys, *(tile(x) for x in setups), progress=progress, lengths=lengths)
-            )
+            done, diverged = chain_eval(
+                params, keys, *(tile(x) for x in setups), progress=progress, lengths=lengths,
+                with_diverged=True,
+            )  # fmt: skip
+            done, diverged = np.asarray(done), np.asarray(diverged)
             wall = round(time.perf_counter() - t0, 1)
             per_seed = []
             for r_, s in enumerate(preset.eval_seeds):
-                part = done[r_ * preset.eval_sequences : (r_ + 1) * preset.eval_sequences]
-                per_seed.append(evaluate.summarize(part, np.asarray(setups[2])) | {"seed": s})
+                part = slice(r_ * preset.eval_sequences, (r_ + 1) * preset.eval_sequences)
+                res = evaluate.summarize(done[part], np.asarray(setups[2]))
+                per_seed.append(res | {"seed": s, "diverged": int(diverged[part].sum())})
             return {"per_seed": per_seed, "wall_s": wall, **_mean_std(per_seed)}
 
         cfg = {

@@ -64,6 +64,8 @@ class Episodes:
       start_step: [B] int32, the env step of s_0: 0 without prefix tasks, else the number of
         unrecorded prefix steps; -1 where the prefix never completed (then length 0 and no valid
         frame: such an episode holds nothing to keep).
+      diverged: [B] bool, the physics went non-finite before the episode ended (`EnvState.diverged`):
+        the frames after that repeat the last finite state, and the episode is not a success.
     """
 
     robot_obs: jax.Array
@@ -77,6 +79,7 @@ class Episodes:
     task_id: jax.Array
     phrasing_id: jax.Array
     start_step: jax.Array | None = None
+    diverged: jax.Array | None = None
 
 
 def _select(pred, a, b):
@@ -119,7 +122,7 @@ def episode(
         state, pcarry, done = c
         action, pcarry_next = act(k, task_id, phrasing_id, state, pcarry)
         nxt = env.step(state, action)
-        ok = rules.success(task_id, s0.info, nxt.info)
+        ok = rules.success(task_id, s0.info, nxt.info) & ~nxt.diverged
         live = ~done
         state = where_state(live, nxt, state)
         pcarry = _select(live, pcarry_next, pcarry)
@@ -142,6 +145,7 @@ def episode(
         task_id=jnp.asarray(task_id, jnp.int32),
         phrasing_id=jnp.asarray(phrasing_id, jnp.int32),
         start_step=jnp.int32(0),
+        diverged=final.diverged,
     )
     return ep, final
 
@@ -196,7 +200,7 @@ def _prefixed_episode(
         task_now, phr_now = current(stage)
         action, pcarry_next = act(k_act, task_now, phr_now, state, pcarry)
         nxt = env.step(state, action)
-        ok = rules.success(task_now, start_info, nxt.info)
+        ok = rules.success(task_now, start_info, nxt.info) & ~nxt.diverged
         live = ~done
         recording = live & (stage >= n_prefix)
         ok_main = recording & ok
@@ -237,6 +241,7 @@ def _prefixed_episode(
         task_id=task_id,
         phrasing_id=phrasing_id,
         start_step=t_start,
+        diverged=final.diverged,
     )
     return ep, final
 

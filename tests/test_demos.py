@@ -2,13 +2,15 @@
 the setups (every task, the seven that need a prefix chain included), and the chained episodes of the
 lift-then-place tasks with the real experts, which must start with the block held."""
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_rollout import press_act, press_init
 
-from rftf_jax import data, demos, experts
+from rftf_jax import data, demos, experts, rollout
 from rftf_jax.envs import layouts, make_env
 from rftf_jax.tasks import instructions, symbolic
 
@@ -29,6 +31,40 @@ def summary(tmp_path_factory):
     # the press script cannot lift, so no chained tasks here (their prefix would never complete)
     cfg = demos.DemoConfig(scenes="ABC", episodes=3, batch=2, horizon=12, seed=0, chains=False)
     return demos.generate(cfg, str(out), press_init, press_act), out
+
+
+def test_diverged_episodes_are_not_written(tmp_path, monkeypatch):
+    """The writer gets only episodes whose simulation stayed finite; the summary counts the rest."""
+    T = 4
+
+    def fake_runner(env, init, act, horizon, start_steps, settle_steps):
+        def run(key, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids):
+            b = scene_ids.shape[0]
+            return rollout.Episodes(
+                robot_obs=np.zeros((b, T + 1, 15), np.float32),
+                scene_obs=np.zeros((b, T + 1, 24), np.float32),
+                layout=np.zeros((b, T + 1, 12), np.float32),
+                actions=np.zeros((b, T, 7), np.float32),
+                valid=np.ones((b, T + 1), bool),
+                length=np.full(b, T, np.int32),
+                success=np.ones(b, bool),
+                scene_id=np.asarray(scene_ids),
+                task_id=np.asarray(task_ids),
+                phrasing_id=np.asarray(phrasing_ids),
+                start_step=np.zeros(b, np.int32),
+                diverged=np.arange(b) % 2 == 1,
+            )
+
+        return run
+
+    monkeypatch.setattr(demos, "_runner", fake_runner)
+    env = SimpleNamespace(scenes="ABC", scene_id=layouts.SCENES.index, impl="fake")
+    cfg = demos.DemoConfig(scenes="ABC", episodes=6, batch=4, horizon=T, chains=False)
+    info = demos.generate(cfg, str(tmp_path / "d"), None, None, env=env)
+    # batches of 4 and 2 (padded to 4): rows 1 and 3 of the first, row 1 of the second diverged
+    assert info["diverged"] == 3 and info["episodes"] == 3
+    assert sum(info["diverged_tasks"].values()) == 3
+    assert data.Dataset.open(tmp_path / "d").num_episodes == 3
 
 
 def test_dataset_is_written_and_loadable(summary):

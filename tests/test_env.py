@@ -300,3 +300,20 @@ def test_jax_impl_agrees_with_native_mujoco():
             mujoco.mj_step(m, d)
         worst = max(worst, float(np.abs(d.qpos[:7] - np.asarray(state.data.qpos[:7])).max()))
     assert worst < 2e-3, worst
+
+
+def test_a_diverged_simulation_freezes_and_stays_flagged(fns, start):
+    """A non-finite physics step keeps the last finite state, flags it, and never unflags it."""
+    _, step = fns
+    rest = jnp.zeros((B, 7)).at[:, -1].set(1.0)
+    # a block velocity no integrator survives, in env 0 only
+    bad = start.replace(data=start.data.replace(qvel=start.data.qvel.at[0].set(1e38)))
+    s1 = step(bad, rest)
+    s2 = step(s1, rest)
+    for s in (s1, s2):
+        assert np.asarray(s.diverged).tolist() == [True, False, False, False]
+        np.testing.assert_array_equal(np.asarray(s.data.qpos[0]), np.asarray(bad.data.qpos[0]))
+        for x in jax.tree.leaves(s.obs):
+            assert np.isfinite(np.asarray(x)).all()
+    assert np.asarray(s2.step).tolist() == [2] * B
+    assert not np.asarray(step(start, rest).diverged).any()

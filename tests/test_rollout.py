@@ -65,3 +65,36 @@ def test_success_ends_the_episode(episodes):
     )
     assert int(final.step[0]) == n and int(final.step[1]) == HORIZON
     assert eps.task_id.tolist() == [TASK_NAMES.index("turn_on_led"), TASK_NAMES.index("open_drawer")]
+
+
+class _Kicked:
+    """The env with a block velocity no integrator survives injected at step 5 in scene D only."""
+
+    def __init__(self, env):
+        self.env, self.config = env, env.config
+
+    def reset(self, *args):
+        return self.env.reset(*args)
+
+    def step(self, state, action):
+        kick = (state.step == 5) & (state.scene_id == 3)
+        qvel = jnp.where(kick, 1e38, state.data.qvel)
+        return self.env.step(state.replace(data=state.data.replace(qvel=qvel)), action)
+
+
+def test_a_diverged_episode_is_flagged_and_fails(episodes):
+    clean, _ = episodes
+    run = rollout.make_rollout(_Kicked(make_env("ABCD")), press_init, press_act, HORIZON)
+    tasks = jnp.asarray([TASK_NAMES.index("turn_on_led")] * 2, jnp.int32)
+    eps, _ = run(
+        jax.random.PRNGKey(0), jnp.asarray([3, 1], jnp.int32), jnp.tile(jnp.asarray(INIT), (2, 1)),
+        tasks, jnp.asarray([0, 1], jnp.int32),
+    )  # fmt: skip
+    assert clean.diverged.tolist() == [False, False]
+    # the press in D would turn the LED on (see test_success_ends_the_episode); diverged, it cannot
+    assert np.asarray(eps.diverged).tolist() == [True, False]
+    assert np.asarray(eps.success).tolist() == [False, True]
+    assert int(eps.length[0]) == HORIZON
+    frames = np.asarray(eps.robot_obs[0])
+    assert np.isfinite(frames).all()
+    np.testing.assert_array_equal(frames[6:], np.broadcast_to(frames[5], frames[6:].shape))

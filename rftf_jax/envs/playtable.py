@@ -178,6 +178,8 @@ class EnvState:
       last_gripper: [] the last gripper action, -1 (close) or +1 (open).
       button_latched: [] bool, the button went past its middle and has not been released yet.
       step: [] int32 control steps since reset.
+      diverged: [] bool, the physics went non-finite at some step since reset; the state has been
+        frozen at the last finite one since then (see `PlaytableEnv.step`).
     """
 
     data: mjx.Data
@@ -189,6 +191,7 @@ class EnvState:
     last_gripper: jax.Array
     button_latched: jax.Array
     step: jax.Array
+    diverged: jax.Array
 
 
 def where_state(pred: jax.Array, on_true: EnvState, on_false: EnvState) -> EnvState:
@@ -459,6 +462,7 @@ class PlaytableEnv:
             last_gripper=last_gripper,
             button_latched=jnp.bool_(False),
             step=jnp.int32(0),
+            diverged=jnp.bool_(False),
         )
 
     def _sample_blocks(self, key, scene_id, regions, candidates: int = 16):
@@ -537,7 +541,7 @@ class PlaytableEnv:
             target_pos = d.site_xpos[self._tcp_site]
             target_euler = controller.mat_to_euler(d.site_xmat[self._tcp_site].reshape(3, 3))
         info = self._info(d, led, bulb)
-        return state.replace(
+        nxt = state.replace(
             data=d,
             obs=self._obs(d, info, gripper),
             info=info,
@@ -547,6 +551,16 @@ class PlaytableEnv:
             button_latched=latched,
             step=state.step + 1,
         )
+        # A diverged simulation (seen on an H200 with MJX's JAX implementation, in the first batch
+        # of 1024 x 360-step expert episodes) would spread NaN through observations into datasets,
+        # values and gradients. It is frozen instead at its last finite state and flagged; its
+        # episode counts as a failure (`rollout`, `evaluate`), demonstrations drop it and
+        # fine-tuning leaves it out of the loss.
+        checked = (d.qpos, d.qvel, *jax.tree.leaves(nxt.obs))
+        finite = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in checked]))
+        bad = state.diverged | ~finite
+        frozen = state.replace(step=state.step + 1, diverged=jnp.bool_(True))
+        return where_state(bad, frozen, nxt)
 
     def _ik(self, m: mjx.Model, d: mjx.Data, target_pos, target_euler) -> jax.Array:
         """[7] joint displacement toward the target pose by damped least squares on MJX's Jacobian,

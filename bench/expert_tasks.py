@@ -28,6 +28,7 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, default=360)
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--tasks", nargs="+", default=None, help="task names (default: every startable one)")
+    p.add_argument("--no-caps", action="store_true", help="JAX implementation without the XML's contact caps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
@@ -38,7 +39,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from rftf_jax import evaluate, experts, jaxcache
-    from rftf_jax.envs import layouts, make_env
+    from rftf_jax.envs import EnvConfig, layouts, make_env
     from rftf_jax.envs.playtable import PlaytableEnv
     from rftf_jax.tasks import symbolic
 
@@ -52,7 +53,7 @@ def main(argv=None) -> int:
         if unknown:
             p.error(f"unknown tasks {unknown}")
         tasks = [symbolic.TASK_IDS[t] for t in args.tasks]
-    env = make_env(args.scenes, impl=args.impl)
+    env = make_env(args.scenes, impl=args.impl, config=EnvConfig(contact_caps=not args.no_caps))
     keys = jax.random.split(jax.random.PRNGKey(args.seed), len(args.scenes) + 1)
     parts = [
         evaluate.task_setups(k, args.episodes, [PlaytableEnv.scene_id(s)], tasks, split="eval")
@@ -90,7 +91,12 @@ def main(argv=None) -> int:
         "meta": benchlib.meta(),
         "device": str(jax.devices()[0].device_kind),
         "impl": env.impl,
-        "settings": {"episodes": args.episodes, "scenes": args.scenes, "max_steps": args.max_steps},
+        "settings": {
+            "episodes": args.episodes,
+            "scenes": args.scenes,
+            "max_steps": args.max_steps,
+            "contact_caps": not args.no_caps,
+        },
         "seed": args.seed,
         "run_s_with_compile": round(run_s, 1),
         "wall_s": round(time.perf_counter() - t_start, 1),

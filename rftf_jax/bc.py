@@ -1,9 +1,20 @@
 """Behaviour cloning of the base policy (`python train.py --stage bc`).
 
-The loss is the negative log-likelihood of the demonstrated action under the policy's own action
-distribution, with the arm's 1000-bin discretisation (`distributions.action_log_prob`), so the
-probabilities PPO later ratios are exactly the ones BC fitted. Batches are windows of `history` frames
-ending at a step of a successful training episode, and that step's action.
+The policy's action distribution (`distributions`: a 1000-bin discretised Gaussian per arm dimension
+and a Bernoulli gripper) is what PPO later takes ratios of, so BC fits that distribution: its spread
+(log-std) and the gripper by the negative log-likelihood of the demonstrated action, and its mean by
+regression, `mean_weight * |mean - action|^2`, with the mean held fixed in the likelihood term.
+
+Why not the plain likelihood for the mean too (`mean_weight=None`, which is still available): with a
+learned std the likelihood lets the model widen the std on the frames it fits worst instead of fitting
+them. Measured on the CPU, 320 frames of 6 expert episodes fitted full-batch for 400 Adam steps:
+the plain likelihood left a mean absolute action error of 0.090 (lr 3e-4) and 0.194 (lr 1e-3); squared
+error alone 0.032; this loss with weight 30, 0.035, at a discretised NLL of 22.9 against 21.2 for the
+plain likelihood. With the plain likelihood, 3000 steps on 192 episodes of three tasks gave 6% closed-loop
+success on those tasks (docs/results.md).
+
+Batches are windows of `history` frames ending at a step of a successful training episode, and that
+step's action.
 """
 
 from __future__ import annotations
@@ -32,6 +43,8 @@ class BCConfig:
     model: the architecture (its `history` sets the observation window).
     demos_per_task: train on only the first this many successful training episodes of each task (the
       demonstration budget); None uses them all.
+    mean_weight: weight of the squared error of the arm mean (module docstring); None fits the mean
+      by the likelihood alone.
     """
 
     batch: int = 256
@@ -42,6 +55,7 @@ class BCConfig:
     seed: int = 0
     model: models.ModelConfig = models.ModelConfig()
     demos_per_task: int | None = None
+    mean_weight: float | None = 30.0
 
 
 def policy_inputs(batch: dict, table: jax.Array) -> models.PolicyInput:
@@ -51,16 +65,28 @@ def policy_inputs(batch: dict, table: jax.Array) -> models.PolicyInput:
     )
 
 
+def bc_loss(params, batch: dict, cfg: BCConfig, table: jax.Array) -> tuple[jax.Array, dict]:
+    """The BC loss of a ChunkSampler batch (module docstring) and its metrics: nll (the policy's
+    discretised action NLL), sq_err (squared error of the arm mean, summed over its 6 dims) and
+    mean_abs_err, each a batch mean."""
+    mean, log_std, logit = models.policy_apply(params, policy_inputs(batch, table), cfg.model)
+    arm = batch["action"][:, : distributions.ARM_DIMS]
+    sq = jnp.sum((mean - arm) ** 2, axis=-1).mean()
+    if cfg.mean_weight is None:
+        nll = -distributions.action_log_prob(mean, log_std, logit, batch["action"]).mean()
+        loss = nll
+    else:
+        fixed = jax.lax.stop_gradient(mean)
+        nll = -distributions.action_log_prob(fixed, log_std, logit, batch["action"]).mean()
+        loss = nll + cfg.mean_weight * sq
+    return loss, {"nll": nll, "sq_err": sq, "mean_abs_err": jnp.abs(mean - arm).mean()}
+
+
 def make_train_step(cfg: BCConfig, tx: optax.GradientTransformation, table: jax.Array):
     """(params, opt_state, batch) -> (params, opt_state, metrics), jitted."""
 
     def loss_fn(params, batch):
-        mean, log_std, logit = models.policy_apply(params, policy_inputs(batch, table), cfg.model)
-        logp = distributions.action_log_prob(mean, log_std, logit, batch["action"])
-        return -logp.mean(), {
-            "nll": -logp.mean(),
-            "mean_abs_err": jnp.abs(mean - batch["action"][:, :6]).mean(),
-        }
+        return bc_loss(params, batch, cfg, table)
 
     @jax.jit
     def step(params, opt_state, batch):

@@ -94,16 +94,20 @@ def _paper() -> Preset:
     # number of optimiser steps far below the paper's (which trained for days on 4 A40s).
     m = models.ModelConfig()
     return Preset(
-        demo_episodes=2048,
+        # 2048 setups gave 1,877 episodes, 67% successful, ~37 per task (H100, 2026-12-16): too few
+        demo_episodes=4096,
         demo_episodes_d=1024,
         demo_batch=1024,
         demo_horizon=360,
         demo_chains=True,
-        bc=bc.BCConfig(batch=256, lr=3e-4, steps=4000, save_every=4000, model=m),
+        # lr 1e-3 and 3x the steps of the first GPU run (4000 at 3e-4 left the policy under 1%); the
+        # mean-regression loss is BCConfig's default (bc.py). ~195 steps/s on an H100: ~60 s a run.
+        bc=bc.BCConfig(batch=256, lr=1e-3, steps=12_000, save_every=4000, model=m),
         bc_budgets=(5, 20),
-        # the paper's value training: 32 windows a step, lr 1e-5, one epoch (one pass over the training
-        # episodes); our dataset is far smaller than CALVIN's, so that is far fewer steps than the paper's
-        value=value_train.ValueTrainConfig(model=m),
+        # the paper's 32 windows a step and lr 1e-5, but 10 epochs: our dataset is far smaller than
+        # CALVIN's, and its one epoch (35 steps on the H100 run) reached 0.860 ordering accuracy, still
+        # rising; 350 steps on the CPU's tiny data reached 0.924 at lr 1e-5 and 0.929 at 1e-4
+        value=value_train.ValueTrainConfig(epochs=10, model=m),
         ppo=finetune.FinetuneConfig(num_envs=250, horizon=360, lr=3e-5, minibatches=10),
         ppo_episodes=1000,
         eval_sequences=1000,

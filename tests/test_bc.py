@@ -1,5 +1,7 @@
 """Behaviour cloning on a tiny synthetic dataset: the loss falls, resuming continues exactly."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -78,3 +80,24 @@ def test_a_checkpoint_loads_as_a_greedy_policy(dataset, tmp_path):
     assert callable(init) and callable(act)
     with pytest.raises(FileNotFoundError):
         bc.load_policy(tmp_path / "missing")
+
+
+def test_the_mean_is_fitted_by_regression_and_the_spread_by_likelihood(dataset):
+    """With mean_weight the arm mean gets its gradient from the squared error alone; without it the
+    loss is the plain likelihood."""
+    table = jax.numpy.asarray(instructions.embedding_table())
+    batch = data.ChunkSampler(data.Dataset.open(dataset), "train", 1, batch_size=16, seed=2).sample()
+    params = models.init_policy(jax.random.PRNGKey(1), CFG.model)
+
+    def head_grads(cfg):
+        g = jax.grad(lambda p: bc.bc_loss(p, batch, cfg, table)[0])(params)
+        return np.asarray(g["action"]["head"]["out"]["kernel"])  # [width, 6 mean + 6 + 1]
+
+    no_mean = head_grads(dataclasses.replace(CFG, mean_weight=0.0))
+    assert np.all(no_mean[:, :6] == 0) and np.abs(no_mean[:, 6:]).max() > 0
+    assert np.abs(head_grads(CFG)[:, :6]).max() > 0
+    plain = dataclasses.replace(CFG, mean_weight=None)
+    loss, m = bc.bc_loss(params, batch, plain, table)
+    assert float(loss) == pytest.approx(float(m["nll"]))
+    loss, m = bc.bc_loss(params, batch, CFG, table)
+    assert float(loss) == pytest.approx(float(m["nll"]) + CFG.mean_weight * float(m["sq_err"]), rel=1e-5)

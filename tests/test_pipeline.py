@@ -55,8 +55,8 @@ def test_presets():
     paper = pipeline.get_preset("paper")
     assert paper.eval_sequences == 1000 and paper.eval_seeds == (0, 1, 2) and paper.eval_max_steps == 360
     assert paper.ppo.eta_success == 0.25 and paper.ppo.eta_failure == 1.0
-    v = paper.value  # the paper's value training: 4 x 8 windows, lr 1e-5, one epoch
-    assert (v.windows, v.lr, v.epochs, v.steps_per_epoch) == (32, 1e-5, 1, None)
+    v = paper.value  # the paper's 4 x 8 windows and lr 1e-5; 10 passes over our smaller dataset
+    assert (v.windows, v.lr, v.epochs, v.steps_per_epoch) == (32, 1e-5, 10, None)
     for p in (tiny, paper):
         assert (p.ppo.num_envs * p.ppo.horizon) % p.ppo.minibatches == 0
 

@@ -54,6 +54,7 @@ class DemoConfig:
       settle_steps: resting steps after each reset before the episode (and the rules' start state)
         begins: the reset state has no block contacts yet (`rollout.settle`).
       chains: also demonstrate the seven tasks that need a prefix chain (module docstring).
+      tasks: only these task names (None: every task); setups stay uniform among their pairs.
       start_steps: scan steps allowed for the prefix chains of one and of two tasks: batches that
         hold chained episodes run horizon + these steps. An episode whose prefix is not done by the
         end of the scan is dropped (counted in the summary's `prefix_failed`); one whose prefix took
@@ -70,6 +71,7 @@ class DemoConfig:
     settle_steps: int = rollout.SETTLE_STEPS
     chains: bool = True
     start_steps: tuple[int, int] = (150, 250)
+    tasks: tuple[str, ...] | None = None
 
 
 PREFIX_LEN = 2  # the longest prefix chain
@@ -130,9 +132,10 @@ def chain_tables() -> tuple[np.ndarray, np.ndarray]:
     return table, prefix
 
 
-def sample_setups(key: jax.Array, n: int, scene_ids: jax.Array, chains: bool = True):
+def sample_setups(key: jax.Array, n: int, scene_ids: jax.Array, chains: bool = True, task_mask=None):
     """n random setups: scene [n], initial state codes [n, 8], task [n], training phrasing [n] and
     prefix task ids [n, PREFIX_LEN] (left-padded with -1; all -1 for a task that applies at reset).
+    task_mask: optional [num_tasks] bool, the tasks to draw from (None: all).
 
     (initial state, task) pairs are uniform among those of `chain_tables()` (with `chains=False`:
     among those that apply at reset, as `symbolic.initial_applicability_table()`).
@@ -145,6 +148,8 @@ def sample_setups(key: jax.Array, n: int, scene_ids: jax.Array, chains: bool = T
         table = jnp.asarray(symbolic.initial_applicability_table())
         prefix = jnp.full(table.shape + (len(COLORS), PREFIX_LEN), -1, jnp.int32)
         prefix = prefix.at[:, :, 1:].set(-2)
+    if task_mask is not None:
+        table = table & jnp.asarray(task_mask, bool)[None, :]
     state_idx, task = symbolic.sample_task_pairs(k_pair, n, codes, table)
     options = prefix[state_idx, task]  # [n, 3, PREFIX_LEN]
     usable = options[:, :, 0] > -2
@@ -154,6 +159,16 @@ def sample_setups(key: jax.Array, n: int, scene_ids: jax.Array, chains: bool = T
     ids, counts = instructions.phrasing_index("train")
     phrasing = instructions.sample_phrasing_ids(k_phr, task, ids, counts)
     return scenes.astype(jnp.int32), codes[state_idx], task, phrasing, pre.astype(jnp.int32)
+
+
+def task_mask(tasks: tuple[str, ...] | None) -> np.ndarray | None:
+    """[num_tasks] bool for `DemoConfig.tasks` (None stays None); unknown names raise ValueError."""
+    if tasks is None:
+        return None
+    unknown = [t for t in tasks if t not in symbolic.TASK_IDS]
+    if unknown or not tasks:
+        raise ValueError(f"unknown tasks {unknown}" if unknown else "tasks must not be empty")
+    return np.isin(np.arange(symbolic.NUM_TASKS), [symbolic.TASK_IDS[t] for t in tasks])
 
 
 def prefix_class(prefix: np.ndarray) -> np.ndarray:
@@ -219,6 +234,11 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
     scenes = layouts.parse_scenes(cfg.scenes)
     if cfg.episodes < 1 or cfg.batch < 1:
         raise ValueError("episodes and batch must be positive")
+    mask = task_mask(cfg.tasks)
+    if mask is not None:
+        table = chain_tables()[0] if cfg.chains else symbolic.initial_applicability_table()
+        if not np.asarray(table)[:, mask].any():
+            raise ValueError(f"no setup admits the tasks {cfg.tasks} (chains={cfg.chains})")
     if env is None:
         env = make_env(scenes, impl=cfg.impl)
     elif not set(scenes) <= set(env.scenes):
@@ -228,7 +248,7 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
     key, k_setup = jax.random.split(jax.random.PRNGKey(cfg.seed))
     setups = jax.tree.map(
         np.asarray,
-        jax.jit(sample_setups, static_argnums=(1, 3))(k_setup, cfg.episodes, scene_ids, cfg.chains),
+        jax.jit(sample_setups, static_argnums=(1, 3))(k_setup, cfg.episodes, scene_ids, cfg.chains, mask),
     )
     order = np.argsort(prefix_class(setups[4]), kind="stable")
     setups = [a[order] for a in setups]

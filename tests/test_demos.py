@@ -206,3 +206,24 @@ def test_chained_place_tasks_succeed(chained_episodes):
     start state was taken at the held block."""
     eps, _ = chained_episodes
     assert int(eps.success[:3].sum()) >= 2, eps.success.tolist()
+
+
+def test_setups_keep_to_the_chosen_tasks():
+    chosen = ("open_drawer", "stack_block")
+    mask = demos.task_mask(chosen)
+    fn = jax.jit(demos.sample_setups, static_argnums=(1, 3))
+    _, _, task, _, prefix = fn(jax.random.PRNGKey(4), 512, jnp.asarray([0, 1, 2]), True, mask)
+    assert {symbolic.TASK_NAMES[t] for t in np.asarray(task)} == set(chosen)
+    # stack_block needs its lift first
+    stack = np.asarray(task) == symbolic.TASK_IDS["stack_block"]
+    assert (np.asarray(prefix)[stack] >= 0).any(axis=-1).all()
+    assert demos.task_mask(None) is None
+    with pytest.raises(ValueError, match="unknown tasks"):
+        demos.task_mask(("open_the_fridge",))
+    with pytest.raises(ValueError, match="no setup admits"):
+        demos.generate(
+            demos.DemoConfig(scenes="A", episodes=2, chains=False, tasks=("stack_block",)),
+            "/nonexistent",
+            None,
+            None,
+        )

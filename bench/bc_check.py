@@ -1,0 +1,112 @@
+"""Can behaviour cloning learn a few tasks? Expert demonstrations of the chosen tasks in one scene,
+a BC run on them, then closed-loop single-task success on those tasks (training and evaluation
+phrasings). A small, controlled check of the BC objective and its settings, before a full run.
+
+    python bench/bc_check.py --out-dir runs/bc_check                      # 3 tasks, ~15 min on 2 CPU cores
+    python bench/bc_check.py --mean-weight none --out-dir runs/bc_nll     # the plain-likelihood loss
+
+The dataset is reused when --out-dir already holds one made with the same settings (delete it to
+regenerate). Writes <out-dir>/bc_check.json and prints a per-task table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import benchlib  # puts the repo root on sys.path
+
+DEFAULT_TASKS = ("open_drawer", "move_slider_left", "turn_on_led")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scene", default="A")
+    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
+    p.add_argument("--episodes", type=int, default=192, help="demonstration setups (all tasks)")
+    p.add_argument("--horizon", type=int, default=120, help="step limit of demos and evaluation")
+    p.add_argument("--steps", type=int, default=3000, help="BC optimiser steps")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--mean-weight", default="30", help="bc.BCConfig.mean_weight, or 'none'")
+    p.add_argument("--eval-episodes", type=int, default=16, help="per task and phrasing split")
+    p.add_argument("--impl", default=None, choices=("jax", "warp"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out-dir", default="runs/bc_check")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+
+    import jax
+    import numpy as np
+
+    from rftf_jax import bc, data, demos, evaluate, experts, jaxcache, models
+    from rftf_jax.envs import PlaytableEnv, make_env
+    from rftf_jax.tasks import symbolic
+
+    jaxcache.enable()
+    unknown = [t for t in args.tasks if t not in symbolic.TASK_IDS]
+    if unknown:
+        p.error(f"unknown tasks {unknown}")
+    weight = None if args.mean_weight.lower() == "none" else float(args.mean_weight)
+    out = Path(args.out_dir)
+    env = make_env(args.scene, impl=args.impl)
+    dcfg = demos.DemoConfig(
+        scenes=args.scene,
+        episodes=args.episodes,
+        batch=min(32, args.episodes),
+        horizon=args.horizon,
+        chains=False,
+        seed=args.seed,
+        tasks=tuple(args.tasks),
+        impl=env.impl,
+    )
+
+    def act(key, task_id, phrasing_id, state, carry):
+        return experts.expert_act(key, task_id, state, carry)
+
+    path = out / "demos"
+    wanted = json.loads(json.dumps(dataclasses.asdict(dcfg) | {"impl": env.impl}))
+    same = path.exists() and data.Dataset.open(path).meta.get("config") == wanted
+    demo_info = None
+    if not same:
+        demo_info = demos.generate(dcfg, path, experts.expert_init, act, overwrite=True, env=env)
+    mcfg = models.ModelConfig()
+    bcfg = bc.BCConfig(batch=256, lr=args.lr, steps=args.steps, save_every=args.steps, seed=args.seed,
+                       model=mcfg, mean_weight=weight)  # fmt: skip
+    ckpt = out / f"bc_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}"
+    bc_info = bc.train_bc(bcfg, path, ckpt)
+    params, _ = bc.load_policy(ckpt)
+    run = evaluate.make_chain_evaluator(env, lambda prm: bc.greedy_policy(prm, mcfg), args.horizon)
+    task_ids = [symbolic.TASK_IDS[t] for t in args.tasks]
+    closed_loop = {}
+    for split in ("train", "eval"):
+        setups = evaluate.task_setups(
+            jax.random.PRNGKey(args.seed + 5), args.eval_episodes, [PlaytableEnv.scene_id(args.scene)],
+            task_ids, split=split,
+        )  # fmt: skip
+        sc, codes, tk, lengths, phr = evaluate.single_task_chains(*setups)
+        done = run(params, jax.random.PRNGKey(args.seed + 6), sc, codes, tk, lengths=lengths, phrasings=phr)
+        closed_loop[split] = evaluate.summarize_tasks(np.asarray(done) >= 1, setups[2])
+    result = {
+        "benchmark": "bc_check",
+        "meta": benchlib.meta(),
+        "settings": vars(args),
+        "demos": demo_info or {"reused": str(path)},
+        "bc": bc_info,
+        "closed_loop": closed_loop,
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    benchlib.write_json(out / "bc_check.json", result)
+    print("| task | train phrasings | eval phrasings |\n|---|---|---|")
+    for t in args.tasks:
+        tr, ev = (closed_loop[s]["per_task"][t] for s in ("train", "eval"))
+        print(f"| {t} | {tr:.2f} | {ev:.2f} |")
+    print(f"bc: {bc_info['metrics']}; wall {result['wall_s']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -176,7 +176,9 @@ def _assert_same_iteration(a, b, exact=False):
     for k in params:
         np.testing.assert_allclose(b[k], a[k], **p_tol, err_msg=k)
     metrics = sorted(k for k in a if k.startswith("metric"))
-    assert len(metrics) == 2 * 9
+    assert metrics == sorted(k for k in b if k.startswith("metric"))
+    names = {k.split("/", 1)[1] for k in metrics}
+    assert {"success_rate", "loss", "kl", "diverged"} <= names and len(metrics) == 2 * len(names)
     for k in metrics:
         np.testing.assert_allclose(b[k], a[k], **m_tol, err_msg=k)
 

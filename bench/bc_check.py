@@ -47,9 +47,10 @@ def main(argv=None) -> int:
     from rftf_jax.tasks import symbolic
 
     jaxcache.enable()
-    unknown = [t for t in args.tasks if t not in symbolic.TASK_IDS]
-    if unknown:
-        p.error(f"unknown tasks {unknown}")
+    try:
+        demos.task_mask(tuple(args.tasks))
+    except ValueError as err:
+        p.error(str(err))
     weight = None if args.mean_weight.lower() == "none" else float(args.mean_weight)
     out = Path(args.out_dir)
     env = make_env(args.scene, impl=args.impl)

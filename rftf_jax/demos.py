@@ -26,6 +26,7 @@ uniformly among the blocks that work.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import time
@@ -254,8 +255,8 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
     setups = [a[order] for a in setups]
     n_batches = -(-cfg.episodes // cfg.batch)
     t0 = time.perf_counter()
-    done, written, successes, steps, prefix_failed, diverged = 0, 0, 0, 0, 0, 0
-    diverged_tasks: dict[str, int] = {}
+    done, written, successes, steps, prefix_failed = 0, 0, 0, 0, 0
+    diverged_tasks = collections.Counter()  # task name -> episodes dropped as diverged
     config = dataclasses.asdict(cfg) | {"impl": env.impl}
     with data.DatasetWriter(out, val_fraction=cfg.val_fraction, split_seed=cfg.seed, config=config,
                             overwrite=overwrite) as writer:  # fmt: skip
@@ -269,9 +270,7 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
             stable = ~eps.diverged[:keep]
             sl = np.flatnonzero(started & stable)
             prefix_failed += int(np.sum(~started))
-            for t in eps.task_id[:keep][started & ~stable]:
-                diverged += 1
-                diverged_tasks[symbolic.TASK_NAMES[t]] = diverged_tasks.get(symbolic.TASK_NAMES[t], 0) + 1
+            diverged_tasks.update(symbolic.TASK_NAMES[t] for t in eps.task_id[:keep][started & ~stable])
             if sl.size:
                 writer.add_batch(
                     robot_obs=eps.robot_obs[sl],
@@ -294,7 +293,7 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
             rate_ok = successes / max(written, 1)
             print(
                 f"\rbatch {b + 1}/{n_batches}  {written} episodes  success {rate_ok:.1%}  "
-                f"prefix failed {prefix_failed}  diverged {diverged}  {rate:.2f} episodes/s  "
+                f"prefix failed {prefix_failed}  diverged {diverged_tasks.total()}  {rate:.2f} episodes/s  "
                 f"eta {eta:.0f} s",
                 end="",
                 flush=True,
@@ -308,8 +307,8 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
         "bytes": ds.nbytes,
         "expert_success": successes / max(written, 1),
         "prefix_failed": prefix_failed,
-        "diverged": diverged,
-        "diverged_tasks": diverged_tasks,
+        "diverged": diverged_tasks.total(),
+        "diverged_tasks": dict(diverged_tasks),
         "wall_s": round(time.perf_counter() - t0, 1),
         "impl": env.impl,
         "backend": jax.default_backend(),

@@ -60,10 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             from rftf_jax import experts
         except ImportError as err:
             p.error(f"the scripted experts are not available yet ({err})")
-        init = experts.expert_init
-
-        def act(key, task_id, phrasing_id, state, carry):
-            return experts.expert_act(key, task_id, state, carry)
+        init, act = experts.as_policy()
 
     import jax
 

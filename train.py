@@ -40,6 +40,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=16, help="demos: envs per compiled rollout")
     parser.add_argument("--horizon", type=int, default=360, help="demos: step limit of an episode")
     parser.add_argument("--overwrite", action="store_true", help="demos: replace an existing dataset")
+    parser.add_argument(
+        "--action-noise", type=float, default=0.0, help="demos: std of the noise on the expert's actions"
+    )
+    parser.add_argument("--goal-jitter", type=float, default=0.0, help="demos: std (m) of the goal offset")
     parser.add_argument("--data", default=None, help="bc, value: the demonstration dataset directory")
     parser.add_argument("--steps-bc", type=int, default=None, help="bc: optimiser steps (preset's default)")
     parser.add_argument("--init", default=None, help="value, ppo: base policy (BC) checkpoint")
@@ -116,12 +120,8 @@ def _all(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 def _demos(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     import json
 
-    from rftf_jax import demos
+    from rftf_jax import demos, experts
 
-    try:
-        from rftf_jax import experts
-    except ImportError as err:
-        parser.error(f"the scripted experts are not available yet ({err}); see the demonstrations issue")
     out = args.out or f"runs/demos/{args.env}"
     cfg = demos.DemoConfig(
         scenes=args.env,
@@ -130,13 +130,10 @@ def _demos(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         horizon=args.horizon,
         seed=args.seed,
         impl=args.impl,
+        expert=experts.ExpertConfig(action_noise=args.action_noise, goal_jitter=args.goal_jitter),
     )
-
-    def act(key, task_id, phrasing_id, state, carry):
-        return experts.expert_act(key, task_id, state, carry)
-
     try:
-        summary = demos.generate(cfg, out, experts.expert_init, act, overwrite=args.overwrite)
+        summary = demos.generate(cfg, out, overwrite=args.overwrite)
     except (ValueError, FileExistsError) as err:
         parser.error(str(err))
     print(json.dumps(summary, indent=2))

@@ -33,6 +33,9 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--mean-weight", default="30", help="bc.BCConfig.mean_weight, or 'none'")
     p.add_argument("--eval-episodes", type=int, default=16, help="per task and phrasing split")
+    p.add_argument("--action-noise", type=float, default=0.0, help="experts.ExpertConfig.action_noise")
+    p.add_argument("--goal-jitter", type=float, default=0.0, help="experts.ExpertConfig.goal_jitter (m)")
+    p.add_argument("--timing-jitter", type=int, default=0, help="experts.ExpertConfig.timing_jitter")
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", default="runs/bc_check")
@@ -63,21 +66,22 @@ def main(argv=None) -> int:
         seed=args.seed,
         tasks=tuple(args.tasks),
         impl=env.impl,
+        expert=experts.ExpertConfig(
+            action_noise=args.action_noise, goal_jitter=args.goal_jitter, timing_jitter=args.timing_jitter
+        ),
     )
 
-    def act(key, task_id, phrasing_id, state, carry):
-        return experts.expert_act(key, task_id, state, carry)
-
-    path = out / "demos"
+    noise = (args.action_noise, args.goal_jitter, args.timing_jitter)
+    path = out / ("demos_noise_" + "_".join(f"{v:g}" for v in noise) if any(noise) else "demos")
     wanted = json.loads(json.dumps(dataclasses.asdict(dcfg) | {"impl": env.impl}))
     same = path.exists() and data.Dataset.open(path).meta.get("config") == wanted
     demo_info = None
     if not same:
-        demo_info = demos.generate(dcfg, path, experts.expert_init, act, overwrite=True, env=env)
+        demo_info = demos.generate(dcfg, path, overwrite=True, env=env)
     mcfg = models.ModelConfig()
     bcfg = bc.BCConfig(batch=256, lr=args.lr, steps=args.steps, save_every=args.steps, seed=args.seed,
                        model=mcfg, mean_weight=weight)  # fmt: skip
-    ckpt = out / f"bc_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}"
+    ckpt = out / f"bc_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}_{path.name}"
     bc_info = bc.train_bc(bcfg, path, ckpt)
     params, _ = bc.load_policy(ckpt)
     run = evaluate.make_chain_evaluator(env, lambda prm: bc.greedy_policy(prm, mcfg), args.horizon)

@@ -88,11 +88,7 @@ def main(argv=None) -> int:
     if args.policy == "expert":
         from rftf_jax import experts
 
-        init = experts.expert_init
-
-        def act(key, task_id, phrasing_id, state, carry):
-            return experts.expert_act(key, task_id, state, carry)
-
+        init, act = experts.as_policy()
         mcfg, source = None, "scripted expert"
     else:
         if args.checkpoint:

@@ -61,11 +61,7 @@ def main(argv=None) -> int:
     ]
     setups = [jnp.concatenate(x) for x in zip(*parts, strict=True)]
     scene_ids, codes, tasks, lengths, phrasings = evaluate.single_task_chains(*setups)
-
-    def act(key, task_id, phrasing_id, state, carry):
-        return experts.expert_act(key, task_id, state, carry)
-
-    run = evaluate.make_evaluator(env, experts.expert_init, act, max_steps=args.max_steps)
+    run = evaluate.make_evaluator(env, *experts.as_policy(), max_steps=args.max_steps)
     t0 = time.perf_counter()
     done, diverged = run(
         keys[0], scene_ids, codes, tasks, progress=True, lengths=lengths, phrasings=phrasings,

@@ -20,7 +20,6 @@ step's action.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -122,6 +121,8 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
     step_fn = make_train_step(cfg, tx, table)
     params, opt_state = state.params, state.opt_state
     metrics = {}
+    log = out_dir.parent / f"{out_dir.name}.metrics.jsonl"
+    checkpoint.trim_log(log, "step", start)
     t0 = time.perf_counter()
     for step in range(start, cfg.steps):
         sampler.reseed(cfg.seed, step)
@@ -139,8 +140,7 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
             checkpoint.save(
                 out_dir, done, checkpoint.TrainState(params, opt_state, jnp.int32(done), key), run_config
             )
-            with open(out_dir.parent / f"{out_dir.name}.metrics.jsonl", "a") as f:
-                f.write(json.dumps({"step": done, **{k: float(v) for k, v in metrics.items()}}) + "\n")
+            checkpoint.append_log(log, {"step": done, **{k: float(v) for k, v in metrics.items()}})
     if progress:
         print()
     return {

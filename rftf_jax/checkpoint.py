@@ -4,6 +4,7 @@
     latest_step(directory) -> int | None
     restore(directory, target_state, step=None, config=None) -> state
     check_config(directory, config)               # ValueError naming the keys that differ
+    append_log(path, row); trim_log(path, key, last)   # a run's JSON-lines log, kept in step with it
 
 ``state`` is any pytree of arrays, by convention a named `TrainState` (style.md: never a positional
 tuple); ``target_state`` gives the structure, dtypes and shardings to restore into (a freshly
@@ -99,6 +100,31 @@ def _write_json_atomic(path: Path, data: dict) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def append_log(path: str | os.PathLike, row: dict) -> None:
+    """Appends one JSON row to a run's log (`<run>.metrics.jsonl` and the like)."""
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def trim_log(path: str | os.PathLike, key: str, last: int) -> None:
+    """Drops the rows of a JSON-lines log whose `key` is above `last`, atomically.
+
+    A run killed after logging a step but before checkpointing it resumes from the earlier
+    checkpoint and logs those steps again; trimming the log to the restored step at start keeps
+    one row per step (0 for a fresh run: rows of an earlier, lost attempt go)."""
+    path = Path(path)
+    if not path.exists():
+        return
+    lines = path.read_text(encoding="utf-8").splitlines()
+    keep = [ln for ln in lines if ln.strip() and json.loads(ln).get(key, 0) <= last]
+    if len(keep) == len(lines):
+        return
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write("".join(ln + "\n" for ln in keep))
+    os.replace(tmp, path)
 
 
 def _is_typed_key(x: Any) -> bool:

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rftf_jax import data, rollout
+from rftf_jax import data, experts, rollout
 from rftf_jax.envs import layouts, make_env
 from rftf_jax.tasks import instructions, symbolic
 
@@ -60,6 +60,10 @@ class DemoConfig:
         hold chained episodes run horizon + these steps. An episode whose prefix is not done by the
         end of the scan is dropped (counted in the summary's `prefix_failed`); one whose prefix took
         more than these steps keeps fewer than `horizon` steps for its task.
+      expert: the scripted expert's options (`experts.ExpertConfig`) when `generate` runs it (its
+        default, no expert functions given). Action noise and goal jitter make demonstrations that
+        leave the expert's clean path and come back (the recorded action is the one executed), what
+        behaviour cloning needs to recover from its own errors (docs/results.md).
     """
 
     scenes: str = "ABC"
@@ -73,6 +77,7 @@ class DemoConfig:
     chains: bool = True
     start_steps: tuple[int, int] = (150, 250)
     tasks: tuple[str, ...] | None = None
+    expert: experts.ExpertConfig = experts.ExpertConfig()
 
 
 PREFIX_LEN = 2  # the longest prefix chain
@@ -221,8 +226,13 @@ def _runner(env, expert_init, expert_act, horizon, start_steps, settle_steps) ->
     return DemoRunner(env, expert_init, expert_act, horizon, start_steps, settle_steps)
 
 
-def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool = False, env=None) -> dict:
+def generate(
+    cfg: DemoConfig, out: str, expert_init=None, expert_act=None, overwrite: bool = False, env=None
+) -> dict:
     """Runs the experts and writes the dataset to `out`; returns a summary dict.
+
+    `expert_init` / `expert_act` (policy interface, `experts.as_policy`) default to the scripted
+    expert with `cfg.expert`; other experts may be given (then `cfg.expert` must stay the default).
 
     `env` (optional) is an existing environment whose scenes include `cfg.scenes`: scenes are data
     to it, so one env (and one compilation per batch shape) can serve several datasets.
@@ -240,6 +250,12 @@ def generate(cfg: DemoConfig, out: str, expert_init, expert_act, overwrite: bool
         table = chain_tables()[0] if cfg.chains else symbolic.initial_applicability_table()
         if not np.asarray(table)[:, mask].any():
             raise ValueError(f"no setup admits the tasks {cfg.tasks} (chains={cfg.chains})")
+    if expert_init is None and expert_act is None:
+        expert_init, expert_act = experts.as_policy(cfg.expert)
+    elif expert_init is None or expert_act is None:
+        raise ValueError("give both expert_init and expert_act, or neither (the scripted expert)")
+    elif cfg.expert != experts.ExpertConfig():
+        raise ValueError("cfg.expert configures the scripted expert, not the expert functions given")
     if env is None:
         env = make_env(scenes, impl=cfg.impl)
     elif not set(scenes) <= set(env.scenes):

@@ -57,6 +57,7 @@ Choices and differences from CALVIN's demonstrations:
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -73,6 +74,7 @@ __all__ = [
     "ExpertState",
     "PROGRAM_NAMES",
     "TASK_PROGRAM",
+    "as_policy",
     "expert_act",
     "expert_init",
     "placing",
@@ -558,6 +560,32 @@ def expert_act(
     phase = jnp.minimum(w + advance.astype(jnp.int32), last)
     new = es.replace(phase=phase, t_phase=jnp.where(advance, 0, t), hold_off=hold_off)
     return action, new
+
+
+def as_policy(config: ExpertConfig | None = None):
+    """The expert (default options when `config` is None) in the policy interface of rollouts,
+    demonstrations and evaluators:
+
+        init(key, task_id, env_state) -> ExpertState
+        act(key, task_id, phrasing_id, env_state, expert_state) -> (action [7], ExpertState)
+
+    (one env; callers vmap). The expert reads privileged state, so it ignores the phrasing. Equal
+    configs give the same two functions, so compilations keyed on them (the demonstration rollouts of
+    `demos.generate`) are shared.
+    """
+    return _policy(ExpertConfig() if config is None else config)
+
+
+@functools.cache
+def _policy(config: ExpertConfig):
+    def init(key, task_id, env_state):
+        return expert_init(key, task_id, env_state, config)
+
+    def act(key, task_id, phrasing_id, env_state, expert_state):
+        del phrasing_id
+        return expert_act(key, task_id, env_state, expert_state, config)
+
+    return init, act
 
 
 def placing(task_id: jax.Array, expert_state: ExpertState) -> jax.Array:

@@ -327,6 +327,9 @@ def train_ppo(
     rows = []
     t0 = time.perf_counter()
     start = int(state.iteration)
+    log = out_dir.parent / f"{out_dir.name}.metrics.jsonl"
+    if parallel.is_main_process():
+        checkpoint.trim_log(log, "iteration", start)
     for it in range(start, iterations):
         t_it = time.perf_counter()
         state, metrics = step(state)
@@ -340,8 +343,7 @@ def train_ppo(
               "iteration_s": time.perf_counter() - t_it}  # fmt: skip
         rows.append(m)
         if parallel.is_main_process():
-            with open(out_dir.parent / f"{out_dir.name}.metrics.jsonl", "a") as f:
-                f.write(json.dumps(m) + "\n")
+            checkpoint.append_log(log, m)
         if (it + 1) % save_every == 0 or it + 1 == iterations:
             checkpoint.save(out_dir, it + 1, state, run_config)
         if progress:

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from rftf_jax import bc, finetune, models, value_train
+from rftf_jax import bc, experts, finetune, models, value_train
 
 EVAL_SCENE = "D"
 TRAIN_SCENES = "ABC"
@@ -42,6 +42,8 @@ class Preset:
       demo_episodes_d: expert episodes in D (only to measure the value model on an unseen scene).
       demo_batch, demo_horizon: envs per compiled demo rollout; step limit of a demo episode.
       demo_chains: also demonstrate the tasks that need a prefix chain (`demos.DemoConfig.chains`).
+      demo_expert: the expert's options for demonstrations (`demos.DemoConfig.expert`): action noise
+        and goal jitter, so BC sees states off the clean path with the expert's corrections.
       bc: the default base policy's training; bc_budgets: demonstrations per task of extra BC runs for
         the budget curve (the default base uses every demonstration).
       value: the value model's training.
@@ -55,6 +57,7 @@ class Preset:
     demo_batch: int
     demo_horizon: int
     demo_chains: bool
+    demo_expert: experts.ExpertConfig
     bc: bc.BCConfig
     bc_budgets: tuple[int, ...]
     value: value_train.ValueTrainConfig
@@ -64,6 +67,11 @@ class Preset:
     eval_seeds: tuple[int, ...]
     eval_max_steps: int
     task_episodes: int
+
+
+# 3 tasks in scene A on the CPU (docs/results.md): clean demonstrations gave BC 33% closed-loop
+# success, these 50% (open_drawer 0 -> 31%, move_slider_left 0 -> 19%, turn_on_led 100%)
+DEMO_NOISE = experts.ExpertConfig(action_noise=0.15, goal_jitter=0.01)
 
 
 def _tiny() -> Preset:
@@ -76,6 +84,7 @@ def _tiny() -> Preset:
         demo_batch=16,
         demo_horizon=120,
         demo_chains=False,
+        demo_expert=DEMO_NOISE,
         bc=bc.BCConfig(batch=64, lr=1e-3, steps=1000, save_every=500, model=m),
         bc_budgets=(),
         value=value_train.ValueTrainConfig(windows=8, lr=1e-3, epochs=2, steps_per_epoch=50, model=m),
@@ -89,9 +98,10 @@ def _tiny() -> Preset:
 
 
 def _paper() -> Preset:
-    # Sized to run on one GPU in two device calls of under 10 minutes (docs/results.md): the model and
-    # CALVIN's evaluation (1000 chains x 3 seeds, 360 steps a subtask) at full size, the data and the
-    # number of optimiser steps far below the paper's (which trained for days on 4 A40s).
+    # The model and CALVIN's evaluation (1000 chains x 3 seeds, 360 steps a subtask) at full size, the
+    # data and the number of optimiser steps far below the paper's (which trained for days on 4 A40s).
+    # Through value-check it took three device calls (~1,280 s) on an H200 (docs/results.md); the
+    # whole run does not fit one session's 30 minutes of device time yet.
     m = models.ModelConfig()
     return Preset(
         # 2048 setups gave 1,877 episodes, 67% successful, ~37 per task (H100, 2026-12-16): too few
@@ -100,14 +110,15 @@ def _paper() -> Preset:
         demo_batch=1024,
         demo_horizon=360,
         demo_chains=True,
+        demo_expert=DEMO_NOISE,
         # lr 1e-3 and 3x the steps of the first GPU run (4000 at 3e-4 left the policy under 1%); the
-        # mean-regression loss is BCConfig's default (bc.py). ~195 steps/s on an H100: ~60 s a run.
+        # mean-regression loss is BCConfig's default (bc.py). H200: 70-115 s a run, compile included.
         bc=bc.BCConfig(batch=256, lr=1e-3, steps=12_000, save_every=4000, model=m),
         bc_budgets=(5, 20),
-        # the paper's 32 windows a step and lr 1e-5, but 10 epochs: our dataset is far smaller than
-        # CALVIN's, and its one epoch (35 steps on the H100 run) reached 0.860 ordering accuracy, still
-        # rising; 350 steps on the CPU's tiny data reached 0.924 at lr 1e-5 and 0.929 at 1e-4
-        value=value_train.ValueTrainConfig(epochs=10, model=m),
+        # the paper's 32 windows a step and lr 1e-5, but 30 epochs: our dataset is far smaller than
+        # CALVIN's; on the H200 (2026-12-16) 10 epochs of 70 steps went 0.684 -> 0.880 ABC-val
+        # ordering accuracy, still rising by ~0.01 an epoch; it trains at ~45 steps/s there.
+        value=value_train.ValueTrainConfig(epochs=30, model=m),
         ppo=finetune.FinetuneConfig(num_envs=250, horizon=360, lr=3e-5, minibatches=10),
         ppo_episodes=1000,
         eval_sequences=1000,
@@ -280,13 +291,10 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
     import jax
     import jax.numpy as jnp
 
-    from rftf_jax import data, demos, evaluate, experts
+    from rftf_jax import data, demos, evaluate
     from rftf_jax.envs import PlaytableEnv, make_env
 
     t_start = time.perf_counter()
-
-    def expert_act(key, task_id, phrasing_id, state, carry):
-        return experts.expert_act(key, task_id, state, carry)
 
     # One env with all four scenes serves every step (demonstrations, evaluation, fine-tuning): the
     # scene is data, so compiled functions are shared between ABC and D.
@@ -302,13 +310,10 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             chains=preset.demo_chains,
             seed=seed * 1000 + seed_offset,
             impl=impl,
+            expert=preset.demo_expert,
         )
         path = root / "demos" / scenes
-        r.step(
-            f"demos-{scenes}",
-            cfg,
-            lambda: demos.generate(cfg, path, experts.expert_init, expert_act, overwrite=True, env=env),
-        )
+        r.step(f"demos-{scenes}", cfg, lambda: demos.generate(cfg, path, overwrite=True, env=env))
         return path
 
     data_abc = demo_step(TRAIN_SCENES, preset.demo_episodes, 0)

@@ -10,7 +10,6 @@ Defaults follow the paper: 32 windows a step (its 4 x 8), learning rate 1e-5, on
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 from pathlib import Path
@@ -73,42 +72,79 @@ def make_train_step(cfg: ValueTrainConfig, tx: optax.GradientTransformation, tab
 LOG_EVERY = 10  # steps between rows of <out>.train.jsonl
 
 
-def make_episode_scorer(cfg: ValueTrainConfig, table: jax.Array, max_frames: int):
-    """(params, episode dict, phrasing) -> values [L+1] for one whole episode, padded to `max_frames`
-    so that one compilation serves every episode."""
-
-    @jax.jit
-    def score(params, robot_obs, scene_obs, layout, phrasing):
-        instr = jnp.broadcast_to(table[phrasing], (max_frames, table.shape[1]))
-        x = models.PolicyInput(instr, robot_obs[:, None], scene_obs[:, None], layout[:, None])
-        return models.value_apply(params, x, cfg.model)
-
-    def run(params, ep: dict, phrasing: int) -> np.ndarray:
-        n = ep["robot_obs"].shape[0]
-        pad = lambda x: np.concatenate([x, np.repeat(x[-1:], max_frames - n, axis=0)])[:max_frames]
-        v = score(params, pad(ep["robot_obs"]), pad(ep["scene_obs"]), pad(ep["layout"]), phrasing)
-        return np.asarray(v)[:n]
-
-    return run
+_FRAME_FIELDS = ("robot_obs", "scene_obs", "layout")
 
 
-def evaluate_ordering(params, ds: data.Dataset, split: str, scorer) -> dict:
+def _pad_stack(xs: list[np.ndarray], frames: int) -> np.ndarray:
+    """[n] arrays [L_i, ...] -> [n, frames, ...], each padded by repeating its last frame."""
+    return np.stack([np.concatenate([x, np.repeat(x[-1:], frames - len(x), axis=0)]) for x in xs])
+
+
+class EpisodeScorer:
+    """Values and ordering metrics of whole episodes, `batch` episodes a call, each padded to
+    `max_frames`: one compilation serves every episode and split, and the metrics are computed on
+    the device (computed eagerly per episode, every new episode length compiled them again).
+
+    `scorer(params, ep, phrasing)` -> values [L+1] of one episode (dict of `Dataset.episode`);
+    `scorer.score(params, eps, phrasings)` -> (values: list of [L_i+1], correct [n], count [n],
+    rho [n]) for n episodes: `value.ordering_accuracy` and `value.spearman_time_correlation` of each.
+    """
+
+    def __init__(self, cfg: ValueTrainConfig, table: jax.Array, max_frames: int, batch: int = 8):
+        self.max_frames, self.batch = max_frames, batch
+
+        @jax.jit
+        def score(params, robot_obs, scene_obs, layout, phrasing, valid):
+            # [B, F, ...] frames, phrasing [B], valid [B, F] -> values [B, F] and per-episode metrics
+            b, f = valid.shape
+            flat = lambda x: x.reshape((b * f, 1) + x.shape[2:])  # noqa: E731
+            instr = jnp.repeat(table[phrasing], f, axis=0)
+            x = models.PolicyInput(instr, flat(robot_obs), flat(scene_obs), flat(layout))
+            v = models.value_apply(params, x, cfg.model).reshape(b, f)
+            correct, count = jax.vmap(value.ordering_accuracy)(v, valid)
+            rho = jax.vmap(value.spearman_time_correlation)(v, valid)
+            return v, correct, count, rho
+
+        self._score = score
+
+    def score(self, params, eps: list[dict], phrasings: list[int]):
+        out = ([], [], [], [])
+        for c in range(0, len(eps), self.batch):
+            chunk, phr = eps[c : c + self.batch], list(phrasings[c : c + self.batch])
+            lengths = [ep["robot_obs"].shape[0] for ep in chunk]
+            if max(lengths) > self.max_frames:
+                raise ValueError(f"an episode has {max(lengths)} frames, this scorer takes {self.max_frames}")
+            pad = self.batch - len(chunk)
+            chunk, phr = chunk + [chunk[-1]] * pad, phr + [phr[-1]] * pad  # padding rows are dropped
+            frames = [_pad_stack([ep[k] for ep in chunk], self.max_frames) for k in _FRAME_FIELDS]
+            valid = np.arange(self.max_frames)[None, :] < np.asarray(lengths + [0] * pad)[:, None]
+            res = self._score(params, *frames, np.asarray(phr, np.int32), valid)
+            v, correct, count, rho = (np.asarray(r)[: len(lengths)] for r in res)
+            out[0].extend(row[:n] for row, n in zip(v, lengths, strict=True))
+            out[1].append(correct), out[2].append(count), out[3].append(rho)
+        cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
+        return out[0], cat(out[1]), cat(out[2]), cat(out[3])
+
+    def __call__(self, params, ep: dict, phrasing: int) -> np.ndarray:
+        return self.score(params, [ep], [phrasing])[0][0]
+
+
+def make_episode_scorer(cfg: ValueTrainConfig, table: jax.Array, max_frames: int) -> EpisodeScorer:
+    """An `EpisodeScorer` for episodes of at most `max_frames` frames."""
+    return EpisodeScorer(cfg, table, max_frames)
+
+
+def evaluate_ordering(params, ds: data.Dataset, split: str, scorer: EpisodeScorer) -> dict:
     """Ordering accuracy over all frame pairs of each successful episode of `split` (the later frame
     should score higher), pooled over episodes, and the mean per-episode Spearman correlation between
     value and time."""
-    correct = count = 0
-    rhos = []
-    for i in ds.split_indices(split, successful_only=True):
-        ep = ds.episode(int(i), with_actions=False)
-        v = scorer(params, ep, int(ds.phrasing_ids[i]))
-        valid = np.ones(v.shape[0], bool)
-        c, k = value.ordering_accuracy(jnp.asarray(v), jnp.asarray(valid))
-        correct, count = correct + int(c), count + int(k)
-        rhos.append(float(value.spearman_time_correlation(jnp.asarray(v), jnp.asarray(valid))))
+    idx = ds.split_indices(split, successful_only=True)
+    eps = [ds.episode(int(i), with_actions=False) for i in idx]
+    _, correct, count, rho = scorer.score(params, eps, [int(ds.phrasing_ids[i]) for i in idx])
     return {
-        "ordering_accuracy": correct / max(count, 1),
-        "spearman": float(np.mean(rhos)) if rhos else float("nan"),
-        "episodes": len(rhos),
+        "ordering_accuracy": int(correct.sum()) / max(int(count.sum()), 1),
+        "spearman": float(np.mean(rho)) if len(rho) else float("nan"),
+        "episodes": len(rho),
     }
 
 
@@ -163,12 +199,14 @@ def train_value(
         with_actions=False,
     )
     params, opt_state = state.params, state.opt_state
+    train_log, val_log = (out_dir.parent / f"{out_dir.name}.{k}.jsonl" for k in ("train", "metrics"))
+    for log in (train_log, val_log):
+        checkpoint.trim_log(log, "step", start)
     for step in range(start, total):
         sampler.reseed(cfg.seed, step)
         params, opt_state, metrics = step_fn(params, opt_state, sampler.sample())
         if step % LOG_EVERY == 0 or step == total - 1:  # the training curve (the paper's Figure 3)
-            with open(out_dir.parent / f"{out_dir.name}.train.jsonl", "a") as f:
-                f.write(json.dumps({"step": step + 1, **{k: float(v) for k, v in metrics.items()}}) + "\n")
+            checkpoint.append_log(train_log, {"step": step + 1, **{k: float(v) for k, v in metrics.items()}})
         if progress and (step % 10 == 0 or step == total - 1):
             rate = (step + 1 - start) / (time.perf_counter() - t0)
             print(
@@ -183,8 +221,7 @@ def train_value(
             val = evaluate_ordering(params, ds, "val", scorer)
             row = {"epoch": epoch, "step": step + 1, "train_loss": float(metrics["loss"]), **val}
             history.append(row)
-            with open(out_dir.parent / f"{out_dir.name}.metrics.jsonl", "a") as f:
-                f.write(json.dumps(row) + "\n")
+            checkpoint.append_log(val_log, row)
             state = checkpoint.TrainState(params, opt_state, jnp.int32(step + 1), key)
             checkpoint.save(out_dir, step + 1, state, run_config)
             if progress:

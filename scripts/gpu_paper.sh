@@ -4,9 +4,10 @@
 #   bash scripts/gpu_paper.sh                       # later parts: fine-tuning and evaluation (continues)
 # Each call stops at BUDGET seconds (default 520) and the next resumes: finished steps are skipped,
 # bc / value / ppo resume from their last checkpoint, a step cut mid-way otherwise starts again.
-# On the H100 (2026-12-16) part 1 of the older, smaller preset took ~900 s over two calls; expect
-# three or four calls for the whole run. Stale state in carry/ from another preset config makes the
-# first changed step stop with an error: delete carry/ when the preset changes.
+# Part 1 (through value-check) took three calls, ~1,280 s, on an H200 (2026-12-16, docs/results.md),
+# before the value stage's validation was made cheap; fine-tuning and its evaluations need about as
+# much again, so the whole run spans two sessions. Stale state in carry/ from another preset config
+# makes the first changed step stop with an error: delete carry/ when the preset changes.
 # A part restores what the previous one packed (carry/paper_state.tar*, put there from its $OUT) and
 # packs the stamps, summaries, metrics and the latest checkpoints into $OUT again, in parts below the
 # 16 MiB a returned file may have.

@@ -1,6 +1,7 @@
 """rftf_jax.checkpoint: round trip, resume, error messages, interrupted writes."""
 
 import functools
+import json
 import os
 import pathlib
 
@@ -194,3 +195,15 @@ def test_interrupted_write_is_not_latest(tmp_path, monkeypatch):
     checkpoint.save(tmp_path, 2, {"w": tree["w"] + 1}, CONFIG)
     assert checkpoint.latest_step(tmp_path) == 2
     assert not any(".orbax-checkpoint-tmp" in p.name for p in tmp_path.iterdir())
+
+
+def test_trim_log_keeps_rows_up_to_the_restored_step(tmp_path):
+    log = tmp_path / "run.metrics.jsonl"
+    checkpoint.trim_log(log, "step", 0)  # no log yet: nothing to do
+    assert not log.exists()
+    for step in (10, 20, 30):
+        checkpoint.append_log(log, {"step": step, "loss": 1.0 / step})
+    checkpoint.trim_log(log, "step", 20)
+    assert [r["step"] for r in map(json.loads, log.read_text().splitlines())] == [10, 20]
+    checkpoint.trim_log(log, "step", 0)
+    assert log.read_text() == ""

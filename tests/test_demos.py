@@ -2,6 +2,7 @@
 the setups (every task, the seven that need a prefix chain included), and the chained episodes of the
 lift-then-place tasks with the real experts, which must start with the block held."""
 
+import dataclasses
 from types import SimpleNamespace
 
 import jax
@@ -33,11 +34,14 @@ def summary(tmp_path_factory):
     return demos.generate(cfg, str(out), press_init, press_act), out
 
 
-def test_diverged_episodes_are_not_written(tmp_path, monkeypatch):
-    """The writer gets only episodes whose simulation stayed finite; the summary counts the rest."""
-    T = 4
+def fake_runner(T: int, seen: dict | None = None):
+    """A stand-in for `demos._runner` (no physics): every episode T steps and successful, the odd
+    rows of each batch diverged; `seen` records the expert functions it was built with."""
 
-    def fake_runner(env, init, act, horizon, start_steps, settle_steps):
+    def make(env, init, act, horizon, start_steps, settle_steps):
+        if seen is not None:
+            seen["fns"] = (init, act)
+
         def run(key, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids):
             b = scene_ids.shape[0]
             return rollout.Episodes(
@@ -57,14 +61,39 @@ def test_diverged_episodes_are_not_written(tmp_path, monkeypatch):
 
         return run
 
-    monkeypatch.setattr(demos, "_runner", fake_runner)
-    env = SimpleNamespace(scenes="ABC", scene_id=layouts.SCENES.index, impl="fake")
-    cfg = demos.DemoConfig(scenes="ABC", episodes=6, batch=4, horizon=T, chains=False)
-    info = demos.generate(cfg, str(tmp_path / "d"), None, None, env=env)
+    return make
+
+
+FAKE_ENV = SimpleNamespace(scenes="ABC", scene_id=layouts.SCENES.index, impl="fake")
+
+
+def test_diverged_episodes_are_not_written(tmp_path, monkeypatch):
+    """The writer gets only episodes whose simulation stayed finite; the summary counts the rest."""
+    monkeypatch.setattr(demos, "_runner", fake_runner(4))
+    cfg = demos.DemoConfig(scenes="ABC", episodes=6, batch=4, horizon=4, chains=False)
+    info = demos.generate(cfg, str(tmp_path / "d"), None, None, env=FAKE_ENV)
     # batches of 4 and 2 (padded to 4): rows 1 and 3 of the first, row 1 of the second diverged
     assert info["diverged"] == 3 and info["episodes"] == 3
     assert sum(info["diverged_tasks"].values()) == 3
     assert data.Dataset.open(tmp_path / "d").num_episodes == 3
+
+
+def test_expert_options_reach_the_expert_and_the_dataset(tmp_path, monkeypatch):
+    """DemoConfig.expert runs the scripted expert with those options (the same functions as
+    `experts.as_policy` gives for them) and is recorded in the dataset's config."""
+    seen = {}
+    monkeypatch.setattr(demos, "_runner", fake_runner(4, seen))
+    noisy = experts.ExpertConfig(action_noise=0.2, goal_jitter=0.01)
+    cfg = demos.DemoConfig(scenes="A", episodes=2, batch=2, horizon=4, chains=False, expert=noisy)
+    demos.generate(cfg, str(tmp_path / "d"), env=FAKE_ENV)
+    assert seen["fns"] == experts.as_policy(noisy) and seen["fns"] != experts.as_policy()
+    recorded = data.Dataset.open(tmp_path / "d").meta["config"]["expert"]
+    assert recorded["action_noise"] == 0.2 and recorded["goal_jitter"] == 0.01
+    with pytest.raises(ValueError, match="not the expert functions given"):
+        demos.generate(cfg, str(tmp_path / "e"), press_init, press_act, env=FAKE_ENV)
+    with pytest.raises(ValueError, match="both"):
+        demos.generate(dataclasses.replace(cfg, expert=experts.ExpertConfig()), str(tmp_path / "e"),
+                       press_init, None, env=FAKE_ENV)  # fmt: skip
 
 
 def test_dataset_is_written_and_loadable(summary):
@@ -152,11 +181,7 @@ def chained_episodes():
     """place_in_slider, place_in_drawer and stack_block after a lift of a table block, next to a task
     without a prefix (turn_on_led), in one batch."""
     env = make_env("D")
-
-    def act(key, task_id, phrasing_id, state, carry):
-        return experts.expert_act(key, task_id, state, carry)
-
-    runner = demos.DemoRunner(env, experts.expert_init, act, HORIZON, (START_STEPS, 0))
+    runner = demos.DemoRunner(env, *experts.as_policy(), HORIZON, (START_STEPS, 0))
     tasks = ["place_in_slider", "place_in_drawer", "stack_block", "turn_on_led"]
     base = dict(led=0, lightbulb=0, slider="right", drawer="open", red_block="table", blue_block="table",
                 pink_block="slider_left", grasped=0)  # fmt: skip

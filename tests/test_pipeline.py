@@ -55,8 +55,8 @@ def test_presets():
     paper = pipeline.get_preset("paper")
     assert paper.eval_sequences == 1000 and paper.eval_seeds == (0, 1, 2) and paper.eval_max_steps == 360
     assert paper.ppo.eta_success == 0.25 and paper.ppo.eta_failure == 1.0
-    v = paper.value  # the paper's 4 x 8 windows and lr 1e-5; 10 passes over our smaller dataset
-    assert (v.windows, v.lr, v.epochs, v.steps_per_epoch) == (32, 1e-5, 10, None)
+    v = paper.value  # the paper's 4 x 8 windows and lr 1e-5; 30 passes over our smaller dataset
+    assert (v.windows, v.lr, v.epochs, v.steps_per_epoch) == (32, 1e-5, 30, None)
     for p in (tiny, paper):
         assert (p.ppo.num_envs * p.ppo.horizon) % p.ppo.minibatches == 0
 
@@ -107,6 +107,7 @@ def micro_preset() -> pipeline.Preset:
         demo_batch=8,
         demo_horizon=150,
         demo_chains=False,
+        demo_expert=pipeline.DEMO_NOISE,
         bc=bc.BCConfig(batch=8, steps=3, save_every=3, model=m),
         bc_budgets=(1,),
         value=value_train.ValueTrainConfig(windows=2, window=3, epochs=1, steps_per_epoch=2, model=m),

@@ -2,8 +2,9 @@
 
 Runs CALVIN's evaluation chains (5 instructions each, evaluation phrasings only, a chain stops at its
 first failure, 360 steps a subtask), all chains in parallel, and reports L1..L5 and Avg. Len. per seed
-and as mean/std, as JSON (--out) and as a markdown table. `--expert` evaluates the scripted expert (an
-upper bound); `--checkpoint` (a trained policy) comes with the behaviour-cloning stage.
+and as mean/std, as JSON (--out, rewritten after every seed with `complete` false until the last) and
+as a markdown table. `--expert` evaluates the scripted expert (an upper bound), `--checkpoint` a
+policy checkpoint (behaviour cloning's or fine-tuning's).
 """
 
 from __future__ import annotations
@@ -56,10 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         except (FileNotFoundError, ValueError, KeyError) as err:
             p.error(f"cannot load a policy from {args.checkpoint}: {err}")
     else:
-        try:
-            from rftf_jax import experts
-        except ImportError as err:
-            p.error(f"the scripted experts are not available yet ({err})")
+        from rftf_jax import experts
+
         init, act = experts.as_policy()
 
     import jax
@@ -70,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     env = make_env(args.env, impl=args.impl)
     run = evaluate.make_evaluator(env, init, act, max_steps=args.max_steps)
     setups = evaluate.eval_setups(args.num_sequences, args.env)
+    keys = [f"L{k}" for k in range(1, 6)] + ["avg_len"]
     per_seed = {}
     for seed in args.seeds:
         t0 = time.perf_counter()
@@ -79,31 +79,42 @@ def main(argv: list[str] | None = None) -> int:
         res["diverged"] = int(np.sum(diverged))  # chains stopped by a non-finite simulation
         res["wall_s"] = round(time.perf_counter() - t0, 1)
         per_seed[str(seed)] = res
-    keys = [f"L{k}" for k in range(1, 6)] + ["avg_len"]
-    mean = {k: float(np.mean([r[k] for r in per_seed.values()])) for k in keys}
-    std = {k: float(np.std([r[k] for r in per_seed.values()])) for k in keys}
-    result = {
+        print(f"seed {seed}: " + "  ".join(f"{k} {res[k]:.3f}" for k in keys) + f"  ({res['wall_s']} s)")
+        if args.out:  # after every seed, so that a run cut short keeps the seeds it finished
+            _write_json(args.out, _result(args, env, per_seed, keys))
+    result = _result(args, env, per_seed, keys)
+    mean, std = result["mean"], result["std"]
+    print("| seed | " + " | ".join(keys) + " | wall (s) |")
+    print("|---" * (len(keys) + 2) + "|")
+    for seed, r in per_seed.items():
+        print(f"| {seed} | " + " | ".join(f"{r[k]:.3f}" for k in keys) + f" | {r['wall_s']} |")
+    print("| mean | " + " | ".join(f"{mean[k]:.3f} +- {std[k]:.3f}" for k in keys) + " | |")
+    return 0
+
+
+def _result(args, env, per_seed: dict, keys: list[str]) -> dict:
+    import jax
+
+    return {
         "policy": "expert" if args.expert else args.checkpoint,
         "scene": args.env,
         "num_sequences": args.num_sequences,
         "max_steps": args.max_steps,
         "impl": env.impl,
         "device": str(jax.devices()[0].device_kind),
+        "seeds": list(args.seeds),
+        "complete": len(per_seed) == len(args.seeds),  # False in the file written after each seed
         "per_seed": per_seed,
-        "mean": mean,
-        "std": std,
+        "mean": {k: float(np.mean([r[k] for r in per_seed.values()])) for k in keys},
+        "std": {k: float(np.std([r[k] for r in per_seed.values()])) for k in keys},
     }
-    print("| seed | " + " | ".join(keys) + " | wall (s) |")
-    print("|---" * (len(keys) + 2) + "|")
-    for seed, r in per_seed.items():
-        print(f"| {seed} | " + " | ".join(f"{r[k]:.3f}" for k in keys) + f" | {r['wall_s']} |")
-    print("| mean | " + " | ".join(f"{mean[k]:.3f} +- {std[k]:.3f}" for k in keys) + " | |")
-    if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(result, f, indent=2)
-        os.replace(tmp, args.out)
-    return 0
+
+
+def _write_json(path: str, obj: dict) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

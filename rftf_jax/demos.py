@@ -60,6 +60,10 @@ class DemoConfig:
         hold chained episodes run horizon + these steps. An episode whose prefix is not done by the
         end of the scan is dropped (counted in the summary's `prefix_failed`); one whose prefix took
         more than these steps keeps fewer than `horizon` steps for its task.
+      single_program: run every batch with the rollout of the longest prefix class in the dataset:
+        one compilation instead of one per class, for the extra start steps in batches without
+        chains. On a GPU compiling dominates (H200: ~110 s a program against ~6 s of extra steps a
+        batch of 1024); on a CPU the steps do.
       expert: the scripted expert's options (`experts.ExpertConfig`) when `generate` runs it (its
         default, no expert functions given). Action noise and goal jitter make demonstrations that
         leave the expert's clean path and come back (the recorded action is the one executed), what
@@ -77,6 +81,7 @@ class DemoConfig:
     chains: bool = True
     start_steps: tuple[int, int] = (150, 250)
     tasks: tuple[str, ...] | None = None
+    single_program: bool = False
     expert: experts.ExpertConfig = experts.ExpertConfig()
 
 
@@ -212,8 +217,12 @@ class DemoRunner:
             )
         return self._fns[cls]
 
-    def __call__(self, key, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids):
-        cls = int(prefix_class(prefix_task_ids).max())
+    def __call__(self, key, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids, cls=None):
+        """`cls`: the program to run (at least the batch's longest prefix class; None: that class)."""
+        need = int(prefix_class(prefix_task_ids).max())
+        cls = need if cls is None else cls
+        if cls < need:
+            raise ValueError(f"prefix class {cls} cannot run a batch that needs {need}")
         args = (key, scene_ids, init_codes, task_ids, phrasing_ids)
         eps, _ = self.fn(cls)(*args) if cls == 0 else self.fn(cls)(*args, jnp.asarray(prefix_task_ids))
         return jax.tree.map(np.asarray, eps)
@@ -268,6 +277,7 @@ def generate(
         jax.jit(sample_setups, static_argnums=(1, 3))(k_setup, cfg.episodes, scene_ids, cfg.chains, mask),
     )
     order = np.argsort(prefix_class(setups[4]), kind="stable")
+    cls = int(prefix_class(setups[4]).max()) if cfg.single_program else None
     setups = [a[order] for a in setups]
     n_batches = -(-cfg.episodes // cfg.batch)
     t0 = time.perf_counter()
@@ -281,7 +291,7 @@ def generate(
             rows = np.arange(b * cfg.batch, (b + 1) * cfg.batch)
             keep = int(np.sum(rows < cfg.episodes))
             rows = np.minimum(rows, cfg.episodes - 1)  # the last batch is padded with repeats
-            eps = runner(k_run, *(a[rows] for a in setups))
+            eps = runner(k_run, *(a[rows] for a in setups), cls=cls)
             started = eps.start_step[:keep] >= 0
             stable = ~eps.diverged[:keep]
             sl = np.flatnonzero(started & stable)

@@ -42,6 +42,8 @@ class Preset:
       demo_episodes_d: expert episodes in D (only to measure the value model on an unseen scene).
       demo_batch, demo_horizon: envs per compiled demo rollout; step limit of a demo episode.
       demo_chains: also demonstrate the tasks that need a prefix chain (`demos.DemoConfig.chains`).
+      demo_single_program: one compiled demonstration rollout per dataset
+        (`demos.DemoConfig.single_program`; pays on a GPU, not on a CPU).
       demo_expert: the expert's options for demonstrations (`demos.DemoConfig.expert`): action noise
         and goal jitter, so BC sees states off the clean path with the expert's corrections.
       bc: the default base policy's training; bc_budgets: demonstrations per task of extra BC runs for
@@ -57,6 +59,7 @@ class Preset:
     demo_batch: int
     demo_horizon: int
     demo_chains: bool
+    demo_single_program: bool
     demo_expert: experts.ExpertConfig
     bc: bc.BCConfig
     bc_budgets: tuple[int, ...]
@@ -84,6 +87,7 @@ def _tiny() -> Preset:
         demo_batch=16,
         demo_horizon=120,
         demo_chains=False,
+        demo_single_program=False,
         demo_expert=DEMO_NOISE,
         bc=bc.BCConfig(batch=64, lr=1e-3, steps=1000, save_every=500, model=m),
         bc_budgets=(),
@@ -110,6 +114,7 @@ def _paper() -> Preset:
         demo_batch=1024,
         demo_horizon=360,
         demo_chains=True,
+        demo_single_program=True,  # H200: 2 programs compiled in ~230 s of the 265 s of demos-ABC
         demo_expert=DEMO_NOISE,
         # lr 1e-3 and 3x the steps of the first GPU run (4000 at 3e-4 left the policy under 1%); the
         # mean-regression loss is BCConfig's default (bc.py). H200: 70-115 s a run, compile included.
@@ -311,6 +316,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             seed=seed * 1000 + seed_offset,
             impl=impl,
             expert=preset.demo_expert,
+            single_program=preset.demo_single_program,
         )
         path = root / "demos" / scenes
         r.step(f"demos-{scenes}", cfg, lambda: demos.generate(cfg, path, overwrite=True, env=env))

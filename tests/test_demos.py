@@ -36,13 +36,16 @@ def summary(tmp_path_factory):
 
 def fake_runner(T: int, seen: dict | None = None):
     """A stand-in for `demos._runner` (no physics): every episode T steps and successful, the odd
-    rows of each batch diverged; `seen` records the expert functions it was built with."""
+    rows of each batch diverged; `seen` records the expert functions it was built with and the
+    program (prefix class) each batch asked for."""
 
     def make(env, init, act, horizon, start_steps, settle_steps):
         if seen is not None:
             seen["fns"] = (init, act)
 
-        def run(key, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids):
+        def run(key, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids, cls=None):
+            if seen is not None:
+                seen.setdefault("cls", []).append(cls)
             b = scene_ids.shape[0]
             return rollout.Episodes(
                 robot_obs=np.zeros((b, T + 1, 15), np.float32),
@@ -94,6 +97,15 @@ def test_expert_options_reach_the_expert_and_the_dataset(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="both"):
         demos.generate(dataclasses.replace(cfg, expert=experts.ExpertConfig()), str(tmp_path / "e"),
                        press_init, None, env=FAKE_ENV)  # fmt: skip
+
+
+def test_single_program_runs_every_batch_with_the_longest_prefix(tmp_path, monkeypatch):
+    for single, want in ((False, None), (True, 2)):
+        seen = {}
+        monkeypatch.setattr(demos, "_runner", fake_runner(4, seen))
+        cfg = demos.DemoConfig(scenes="ABC", episodes=64, batch=16, horizon=4, single_program=single)
+        demos.generate(cfg, str(tmp_path / str(single)), env=FAKE_ENV)
+        assert seen["cls"] == [want] * 4
 
 
 def test_dataset_is_written_and_loadable(summary):

@@ -107,6 +107,7 @@ def micro_preset() -> pipeline.Preset:
         demo_batch=8,
         demo_horizon=150,
         demo_chains=False,
+        demo_single_program=False,
         demo_expert=pipeline.DEMO_NOISE,
         bc=bc.BCConfig(batch=8, steps=3, save_every=3, model=m),
         bc_budgets=(1,),

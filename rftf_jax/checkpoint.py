@@ -88,18 +88,21 @@ def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: tree}
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
+def _write_text_atomic(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-            f.write("\n")
+            f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    _write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def append_log(path: str | os.PathLike, row: dict) -> None:
@@ -119,12 +122,8 @@ def trim_log(path: str | os.PathLike, key: str, last: int) -> None:
         return
     lines = path.read_text(encoding="utf-8").splitlines()
     keep = [ln for ln in lines if ln.strip() and json.loads(ln).get(key, 0) <= last]
-    if len(keep) == len(lines):
-        return
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write("".join(ln + "\n" for ln in keep))
-    os.replace(tmp, path)
+    if len(keep) < len(lines):
+        _write_text_atomic(path, "".join(ln + "\n" for ln in keep))
 
 
 def _is_typed_key(x: Any) -> bool:

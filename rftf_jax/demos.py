@@ -143,6 +143,18 @@ def chain_tables() -> tuple[np.ndarray, np.ndarray]:
     return table, prefix
 
 
+def setup_tables(chains: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The (initial state, task) pairs setups are drawn from: `chain_tables()`, or with `chains=False`
+    those that apply at reset (`symbolic.initial_applicability_table()`) with no prefix options (one
+    option of all -1, the others marked unusable with -2)."""
+    if chains:
+        return chain_tables()
+    table = np.asarray(symbolic.initial_applicability_table())
+    prefix = np.full(table.shape + (len(COLORS), PREFIX_LEN), -1, np.int32)
+    prefix[:, :, 1:] = -2
+    return table, prefix
+
+
 def sample_setups(key: jax.Array, n: int, scene_ids: jax.Array, chains: bool = True, task_mask=None):
     """n random setups: scene [n], initial state codes [n, 8], task [n], training phrasing [n] and
     prefix task ids [n, PREFIX_LEN] (left-padded with -1; all -1 for a task that applies at reset).
@@ -153,12 +165,7 @@ def sample_setups(key: jax.Array, n: int, scene_ids: jax.Array, chains: bool = T
     """
     k_scene, k_pair, k_phr, k_x = jax.random.split(key, 4)
     codes = jnp.asarray(symbolic.initial_state_codes())
-    if chains:
-        table, prefix = (jnp.asarray(a) for a in chain_tables())
-    else:
-        table = jnp.asarray(symbolic.initial_applicability_table())
-        prefix = jnp.full(table.shape + (len(COLORS), PREFIX_LEN), -1, jnp.int32)
-        prefix = prefix.at[:, :, 1:].set(-2)
+    table, prefix = (jnp.asarray(a) for a in setup_tables(chains))
     if task_mask is not None:
         table = table & jnp.asarray(task_mask, bool)[None, :]
     state_idx, task = symbolic.sample_task_pairs(k_pair, n, codes, table)
@@ -256,8 +263,7 @@ def generate(
         raise ValueError("episodes and batch must be positive")
     mask = task_mask(cfg.tasks)
     if mask is not None:
-        table = chain_tables()[0] if cfg.chains else symbolic.initial_applicability_table()
-        if not np.asarray(table)[:, mask].any():
+        if not setup_tables(cfg.chains)[0][:, mask].any():
             raise ValueError(f"no setup admits the tasks {cfg.tasks} (chains={cfg.chains})")
     if expert_init is None and expert_act is None:
         expert_init, expert_act = experts.as_policy(cfg.expert)
@@ -276,8 +282,9 @@ def generate(
         np.asarray,
         jax.jit(sample_setups, static_argnums=(1, 3))(k_setup, cfg.episodes, scene_ids, cfg.chains, mask),
     )
-    order = np.argsort(prefix_class(setups[4]), kind="stable")
-    cls = int(prefix_class(setups[4]).max()) if cfg.single_program else None
+    classes = prefix_class(setups[4])
+    order = np.argsort(classes, kind="stable")
+    cls = int(classes.max()) if cfg.single_program else None
     setups = [a[order] for a in setups]
     n_batches = -(-cfg.episodes // cfg.batch)
     t0 = time.perf_counter()

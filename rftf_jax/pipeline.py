@@ -457,7 +457,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         out = {}
         for label, path in (("ABC-val", data_abc), ("D", data_d)):
             ds = data.Dataset.open(path, allow_actions=False)
-            scorer = value_train.make_episode_scorer(preset.value, table, int(ds.lengths.max()) + 1)
+            scorer = value_train.EpisodeScorer(preset.value, table, int(ds.lengths.max()) + 1)
             splits = ("val",) if label == "ABC-val" else ("train", "val")
             parts = [value_train.evaluate_ordering(params, ds, s, scorer) for s in splits]
             n = sum(p["episodes"] for p in parts)

@@ -108,7 +108,7 @@ class EpisodeScorer:
         self._score = score
 
     def score(self, params, eps: list[dict], phrasings: list[int]):
-        out = ([], [], [], [])
+        values, correct, count, rho = [], [], [], []
         for c in range(0, len(eps), self.batch):
             chunk, phr = eps[c : c + self.batch], list(phrasings[c : c + self.batch])
             lengths = [ep["robot_obs"].shape[0] for ep in chunk]
@@ -119,19 +119,16 @@ class EpisodeScorer:
             frames = [_pad_stack([ep[k] for ep in chunk], self.max_frames) for k in _FRAME_FIELDS]
             valid = np.arange(self.max_frames)[None, :] < np.asarray(lengths + [0] * pad)[:, None]
             res = self._score(params, *frames, np.asarray(phr, np.int32), valid)
-            v, correct, count, rho = (np.asarray(r)[: len(lengths)] for r in res)
-            out[0].extend(row[:n] for row, n in zip(v, lengths, strict=True))
-            out[1].append(correct), out[2].append(count), out[3].append(rho)
+            v, c, k, r = (np.asarray(x)[: len(lengths)] for x in res)
+            values.extend(row[:n] for row, n in zip(v, lengths, strict=True))
+            correct.append(c)
+            count.append(k)
+            rho.append(r)
         cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
-        return out[0], cat(out[1]), cat(out[2]), cat(out[3])
+        return values, cat(correct), cat(count), cat(rho)
 
     def __call__(self, params, ep: dict, phrasing: int) -> np.ndarray:
         return self.score(params, [ep], [phrasing])[0][0]
-
-
-def make_episode_scorer(cfg: ValueTrainConfig, table: jax.Array, max_frames: int) -> EpisodeScorer:
-    """An `EpisodeScorer` for episodes of at most `max_frames` frames."""
-    return EpisodeScorer(cfg, table, max_frames)
 
 
 def evaluate_ordering(params, ds: data.Dataset, split: str, scorer: EpisodeScorer) -> dict:
@@ -187,7 +184,7 @@ def train_value(
             print(f"resuming from step {int(state.step)} in {out_dir}")
     step_fn = make_train_step(cfg, tx, table)
     max_frames = int(ds.lengths.max()) + 1
-    scorer = make_episode_scorer(cfg, table, max_frames)
+    scorer = EpisodeScorer(cfg, table, max_frames)
     history = []
     t0 = time.perf_counter()
     start = int(state.step)

@@ -44,6 +44,9 @@ def main(argv: list[str] | None = None) -> int:
         "--action-noise", type=float, default=0.0, help="demos: std of the noise on the expert's actions"
     )
     parser.add_argument("--goal-jitter", type=float, default=0.0, help="demos: std (m) of the goal offset")
+    parser.add_argument(
+        "--exec-noise", type=float, default=0.0, help="demos: std of the execution noise (DART; clean labels)"
+    )
     parser.add_argument("--data", default=None, help="bc, value: the demonstration dataset directory")
     parser.add_argument("--steps-bc", type=int, default=None, help="bc: optimiser steps (preset's default)")
     parser.add_argument("--init", default=None, help="value, ppo: base policy (BC) checkpoint")
@@ -131,6 +134,7 @@ def _demos(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         seed=args.seed,
         impl=args.impl,
         expert=experts.ExpertConfig(action_noise=args.action_noise, goal_jitter=args.goal_jitter),
+        exec_noise=args.exec_noise,
     )
     try:
         summary = demos.generate(cfg, out, overwrite=args.overwrite)

@@ -25,19 +25,27 @@ DEFAULT_TASKS = ("open_drawer", "move_slider_left", "turn_on_led")
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scene", default="A")
-    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
+    p.add_argument("--scene", default="A", help="demonstration scenes, a subset of ABCD")
+    p.add_argument("--eval-scene", default=None, help="scenes of the closed-loop check (default --scene)")
+    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS), help="task names, or 'all' (startable)")
+    p.add_argument("--batch", type=int, default=32, help="demonstration envs per rollout")
     p.add_argument("--episodes", type=int, default=192, help="demonstration setups (all tasks)")
     p.add_argument("--horizon", type=int, default=120, help="step limit of demos and evaluation")
+    p.add_argument("--eval-horizon", type=int, default=None, help="step limit of the evaluation (--horizon)")
     p.add_argument("--steps", type=int, default=3000, help="BC optimiser steps")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--mean-weight", default="30", help="bc.BCConfig.mean_weight, or 'none'")
+    p.add_argument("--schedule", default="cosine", choices=("cosine", "constant"), help="BCConfig.schedule")
+    p.add_argument("--clip-norm", default="1", help="bc.BCConfig.clip_norm, or 'none'")
     p.add_argument("--eval-episodes", type=int, default=16, help="per task and phrasing split")
     p.add_argument("--action-noise", type=float, default=0.0, help="experts.ExpertConfig.action_noise")
     p.add_argument("--goal-jitter", type=float, default=0.0, help="experts.ExpertConfig.goal_jitter (m)")
     p.add_argument("--timing-jitter", type=int, default=0, help="experts.ExpertConfig.timing_jitter")
+    p.add_argument("--exec-noise", type=float, default=0.0, help="demos.DemoConfig.exec_noise (DART)")
+    p.add_argument("--absolute-obs", action="store_true", help="models.ModelConfig(ee_relative=False)")
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="demonstrations (and BC unless --bc-seed)")
+    p.add_argument("--bc-seed", type=int, default=None, help="BC's init and batches, and the evaluation")
     p.add_argument("--out-dir", default="runs/bc_check")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
@@ -46,54 +54,66 @@ def main(argv=None) -> int:
     import numpy as np
 
     from rftf_jax import bc, data, demos, evaluate, experts, jaxcache, models
-    from rftf_jax.envs import PlaytableEnv, make_env
+    from rftf_jax.envs import PlaytableEnv, layouts, make_env
     from rftf_jax.tasks import symbolic
 
     jaxcache.enable()
+    tasks = None if args.tasks == ["all"] else tuple(args.tasks)
+    eval_scenes = args.eval_scene or args.scene
     try:
-        demos.task_mask(tuple(args.tasks))
+        demos.task_mask(tasks)
+        args.scene, eval_scenes = layouts.parse_scenes(args.scene), layouts.parse_scenes(eval_scenes)
+        scenes = layouts.parse_scenes("".join(set(args.scene + eval_scenes)))
     except ValueError as err:
         p.error(str(err))
     weight = None if args.mean_weight.lower() == "none" else float(args.mean_weight)
     out = Path(args.out_dir)
-    env = make_env(args.scene, impl=args.impl)
+    env = make_env(scenes, impl=args.impl)
     dcfg = demos.DemoConfig(
         scenes=args.scene,
         episodes=args.episodes,
-        batch=min(32, args.episodes),
+        batch=min(args.batch, args.episodes),
         horizon=args.horizon,
         chains=False,
         seed=args.seed,
-        tasks=tuple(args.tasks),
+        tasks=tasks,
         impl=env.impl,
         expert=experts.ExpertConfig(
             action_noise=args.action_noise, goal_jitter=args.goal_jitter, timing_jitter=args.timing_jitter
         ),
+        exec_noise=args.exec_noise,
     )
 
     noise = (args.action_noise, args.goal_jitter, args.timing_jitter)
-    path = out / ("demos_noise_" + "_".join(f"{v:g}" for v in noise) if any(noise) else "demos")
+    name = "demos_noise_" + "_".join(f"{v:g}" for v in noise) if any(noise) else "demos"
+    path = out / (name + (f"_exec{args.exec_noise:g}" if args.exec_noise else ""))
     wanted = json.loads(json.dumps(dataclasses.asdict(dcfg) | {"impl": env.impl}))
     same = path.exists() and data.Dataset.open(path).meta.get("config") == wanted
     demo_info = None
     if not same:
         demo_info = demos.generate(dcfg, path, overwrite=True, env=env)
-    mcfg = models.ModelConfig()
-    bcfg = bc.BCConfig(batch=256, lr=args.lr, steps=args.steps, save_every=args.steps, seed=args.seed,
-                       model=mcfg, mean_weight=weight)  # fmt: skip
-    ckpt = out / f"bc_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}_{path.name}"
+    mcfg = models.ModelConfig(ee_relative=not args.absolute_obs)
+    bc_seed = args.seed if args.bc_seed is None else args.bc_seed
+    clip = None if args.clip_norm.lower() == "none" else float(args.clip_norm)
+    bcfg = bc.BCConfig(batch=256, lr=args.lr, steps=args.steps, save_every=args.steps, seed=bc_seed,
+                       model=mcfg, mean_weight=weight, schedule=args.schedule, clip_norm=clip)  # fmt: skip
+    obs = "abs" if args.absolute_obs else "rel"
+    opt = f"{args.schedule}_clip{args.clip_norm}"
+    ckpt = out / f"bc_{obs}_{opt}_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}_seed{bc_seed}_{path.name}"
     bc_info = bc.train_bc(bcfg, path, ckpt)
     params, _ = bc.load_policy(ckpt)
-    run = evaluate.make_chain_evaluator(env, lambda prm: bc.greedy_policy(prm, mcfg), args.horizon)
-    task_ids = [symbolic.TASK_IDS[t] for t in args.tasks]
+    run = evaluate.make_chain_evaluator(
+        env, lambda prm: bc.greedy_policy(prm, mcfg), args.eval_horizon or args.horizon
+    )
+    task_ids = None if tasks is None else [symbolic.TASK_IDS[t] for t in tasks]
     closed_loop = {}
     for split in ("train", "eval"):
         setups = evaluate.task_setups(
-            jax.random.PRNGKey(args.seed + 5), args.eval_episodes, [PlaytableEnv.scene_id(args.scene)],
-            task_ids, split=split,
+            jax.random.PRNGKey(bc_seed + 5), args.eval_episodes,
+            [PlaytableEnv.scene_id(s) for s in eval_scenes], task_ids, split=split,
         )  # fmt: skip
         sc, codes, tk, lengths, phr = evaluate.single_task_chains(*setups)
-        done = run(params, jax.random.PRNGKey(args.seed + 6), sc, codes, tk, lengths=lengths, phrasings=phr)
+        done = run(params, jax.random.PRNGKey(bc_seed + 6), sc, codes, tk, lengths=lengths, phrasings=phr)
         closed_loop[split] = evaluate.summarize_tasks(np.asarray(done) >= 1, setups[2])
     result = {
         "benchmark": "bc_check",
@@ -106,7 +126,7 @@ def main(argv=None) -> int:
     }
     benchlib.write_json(out / "bc_check.json", result)
     print("| task | train phrasings | eval phrasings |\n|---|---|---|")
-    for t in args.tasks:
+    for t in closed_loop["train"]["per_task"]:
         tr, ev = (closed_loop[s]["per_task"][t] for s in ("train", "eval"))
         print(f"| {t} | {tr:.2f} | {ev:.2f} |")
     print(f"bc: {bc_info['metrics']}; wall {result['wall_s']} s")

@@ -44,6 +44,11 @@ class BCConfig:
       demonstration budget); None uses them all.
     mean_weight: weight of the squared error of the arm mean (module docstring); None fits the mean
       by the likelihood alone.
+    schedule: "cosine" (linear warm-up over `warmup` steps, then cosine decay to 1% of `lr` at
+      `steps`) or "constant". The schedule's step count lives in the optimiser state, so a resumed
+      run continues it; a run resumed with a larger `steps` follows, from its current step, the
+      decay to the new end (its learning rate jumps up to that curve).
+    clip_norm: clip gradients to this global norm (None: no clipping).
     """
 
     batch: int = 256
@@ -55,6 +60,28 @@ class BCConfig:
     model: models.ModelConfig = models.ModelConfig()
     demos_per_task: int | None = None
     mean_weight: float | None = 30.0
+    schedule: str = "cosine"
+    warmup: int = 500
+    clip_norm: float | None = 1.0
+
+    def __post_init__(self):
+        if self.schedule not in ("cosine", "constant"):
+            raise ValueError(f"schedule must be 'cosine' or 'constant', got {self.schedule!r}")
+
+
+# Checkpoints saved before the schedule and clipping existed were trained with neither.
+_OLD_OPTIMIZER = {"schedule": "constant", "clip_norm": None}
+
+
+def make_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
+    """AdamW at `cfg.lr` with `cfg.schedule`, after clipping the gradient's global norm."""
+    lr = cfg.lr
+    if cfg.schedule == "cosine":
+        warmup = min(cfg.warmup, cfg.steps // 10)
+        decay = max(cfg.steps, warmup + 1)
+        lr = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, warmup, decay, end_value=cfg.lr * 0.01)
+    tx = optax.adamw(lr, weight_decay=cfg.weight_decay)
+    return tx if cfg.clip_norm is None else optax.chain(optax.clip_by_global_norm(cfg.clip_norm), tx)
 
 
 def policy_inputs(batch: dict, table: jax.Array) -> models.PolicyInput:
@@ -104,7 +131,7 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
     """
     ds = data.Dataset.open(data_path)
     table = jnp.asarray(instructions.embedding_table())
-    tx = optax.adamw(cfg.lr, weight_decay=cfg.weight_decay)
+    tx = make_optimizer(cfg)
     key = jax.random.PRNGKey(cfg.seed)
     params = models.init_policy(key, cfg.model)
     state = checkpoint.TrainState(params=params, opt_state=tx.init(params), step=jnp.int32(0), key=key)
@@ -168,9 +195,10 @@ def load_policy(directory, step: int | None = None) -> tuple[dict, models.ModelC
         value = models.init_value_from_policy(jax.random.PRNGKey(0), policy, mcfg)
         target = finetune.init_state(fcfg, policy, value, jax.random.PRNGKey(0))
         return checkpoint.restore(directory, target, step=step).params, mcfg
+    saved = {**_OLD_OPTIMIZER, **saved}
     cfg = BCConfig(**{k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(BCConfig)}
                       and k != "model"}, model=mcfg)  # fmt: skip
-    tx = optax.adamw(cfg.lr, weight_decay=cfg.weight_decay)
+    tx = make_optimizer(cfg)
     params = models.init_policy(jax.random.PRNGKey(0), mcfg)
     target = checkpoint.TrainState(params, tx.init(params), jnp.int32(0), jax.random.PRNGKey(0))
     return checkpoint.restore(directory, target, step=step).params, mcfg

@@ -68,6 +68,9 @@ class DemoConfig:
         default, no expert functions given). Action noise and goal jitter make demonstrations that
         leave the expert's clean path and come back (the recorded action is the one executed), what
         behaviour cloning needs to recover from its own errors (docs/results.md).
+      exec_noise: std of the execution noise (`rollout.perturb`, DART): the env executes the
+        expert's action plus noise and the dataset records the clean action, so the labels stay
+        noise-free while the states leave the clean path. Works with any expert.
     """
 
     scenes: str = "ABC"
@@ -83,6 +86,7 @@ class DemoConfig:
     tasks: tuple[str, ...] | None = None
     single_program: bool = False
     expert: experts.ExpertConfig = experts.ExpertConfig()
+    exec_noise: float = 0.0
 
 
 PREFIX_LEN = 2  # the longest prefix chain
@@ -210,17 +214,19 @@ class DemoRunner:
         horizon: int,
         start_steps=(150, 250),
         settle_steps=rollout.SETTLE_STEPS,
+        exec_noise: float = 0.0,
     ):
         self.env, self.init, self.act, self.horizon = env, expert_init, expert_act, horizon
         self.start_steps = tuple(start_steps)
         self.settle_steps = settle_steps
+        self.exec_noise = exec_noise
         self._fns = {}
 
     def fn(self, cls: int):
         if cls not in self._fns:
             steps = 0 if cls == 0 else self.start_steps[cls - 1]
             self._fns[cls] = rollout.make_rollout(
-                self.env, self.init, self.act, self.horizon, steps, self.settle_steps
+                self.env, self.init, self.act, self.horizon, steps, self.settle_steps, self.exec_noise
             )
         return self._fns[cls]
 
@@ -236,10 +242,10 @@ class DemoRunner:
 
 
 @functools.lru_cache(maxsize=4)
-def _runner(env, expert_init, expert_act, horizon, start_steps, settle_steps) -> DemoRunner:
+def _runner(env, expert_init, expert_act, horizon, start_steps, settle_steps, exec_noise) -> DemoRunner:
     # Shared between datasets made with one env in one process (the pipeline's ABC and D): each
     # DemoRunner compiles its own rollouts, and MJX Warp programs miss the persistent cache.
-    return DemoRunner(env, expert_init, expert_act, horizon, start_steps, settle_steps)
+    return DemoRunner(env, expert_init, expert_act, horizon, start_steps, settle_steps, exec_noise)
 
 
 def generate(
@@ -275,7 +281,9 @@ def generate(
         env = make_env(scenes, impl=cfg.impl)
     elif not set(scenes) <= set(env.scenes):
         raise ValueError(f"the env holds scenes {env.scenes}, not all of {scenes}")
-    runner = _runner(env, expert_init, expert_act, cfg.horizon, tuple(cfg.start_steps), cfg.settle_steps)
+    runner = _runner(
+        env, expert_init, expert_act, cfg.horizon, tuple(cfg.start_steps), cfg.settle_steps, cfg.exec_noise
+    )
     scene_ids = jnp.asarray([env.scene_id(s) for s in scenes], jnp.int32)
     key, k_setup = jax.random.split(jax.random.PRNGKey(cfg.seed))
     setups = jax.tree.map(

@@ -9,7 +9,8 @@
 Per frame (H frames of history, oldest first, the last one is the current step) the encoders
 make six tokens: robot state, fixtures (slider, drawer, button, switch, lightbulb, LED), one per
 block (red, blue, pink) and one for the layout (the four handle positions); the instruction
-embedding adds one token. Angles (the tcp euler robot_obs[3:6] and each block's euler
+embedding adds one token. With `ModelConfig.ee_relative` (the default) the block and layout tokens
+also see their positions relative to the tcp. Angles (the tcp euler robot_obs[3:6] and each block's euler
 scene_obs[6+6k+3 : 6+6k+6]) enter as (sin, cos), so a roll near +-pi, which wraps, is a smooth
 input. Each token gets a learned token-type embedding and, for per-frame tokens, a learned frame
 embedding.
@@ -69,6 +70,8 @@ LAYOUT_DIM = 12
 NUM_BLOCKS = 3
 NUM_FIXTURES = 6  # slider, drawer, button, switch, lightbulb, LED: scene_obs[0:6]
 TOKENS_PER_FRAME = 3 + NUM_BLOCKS  # robot, fixtures, blocks (3), layout
+# Metres -> input units of the tcp-relative positions: a grasp needs ~1 cm, which becomes 0.1.
+REL_SCALE = 10.0
 
 GROUPS: tuple[str, ...] = ("encoders", "backbone", "action", "value")
 # Token types (the learned type embedding of each token).
@@ -90,6 +93,9 @@ class ModelConfig:
       num_value_tokens: learned query tokens read by the value head.
       log_std_min, log_std_max: range of the arm log-std (a smooth squash, see `ActionHead`).
       log_std_init: log-std at initialisation (head output near zero).
+      ee_relative: also give each block token and the layout token the positions relative to the
+        tcp, scaled by `REL_SCALE` (see `Encoders`). Checkpoints saved before this field existed
+        load with False (`from_dict`).
     """
 
     width: int = 128
@@ -102,6 +108,7 @@ class ModelConfig:
     log_std_min: float = -5.0
     log_std_max: float = 1.0
     log_std_init: float = -1.0
+    ee_relative: bool = True
 
     def __post_init__(self):
         if self.width % self.num_heads:
@@ -117,8 +124,9 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         """The config saved in a checkpoint's config.json (JSON lists back to tuples; unknown keys
-        dropped)."""
+        dropped). A config without `ee_relative` predates it: those params were made without."""
         names = {f.name for f in dataclasses.fields(cls)}
+        d = {"ee_relative": False, **d}
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names})
 
     @classmethod
@@ -198,6 +206,11 @@ def block_features(scene_obs: Array) -> Array:
     return jnp.concatenate([blocks[..., :3], _sincos(blocks[..., 3:])], axis=-1)
 
 
+def relative_positions(points: Array, robot_obs: Array) -> Array:
+    """points [..., K, 3], robot_obs [..., 15] -> [..., K, 3]: (point - tcp) * REL_SCALE."""
+    return (points - robot_obs[..., None, :3]) * REL_SCALE
+
+
 class Encoders(nn.Module):
     """PolicyInput -> context tokens [B, 1 + 6 H, D] (instruction first, then frame by frame)."""
 
@@ -210,8 +223,17 @@ class Encoders(nn.Module):
         instr = nn.Dense(d, name="instruction")(x.instruction)[:, None]  # [B, 1, D]
         robot = nn.Dense(d, name="robot")(robot_features(x.robot_obs))  # [B, H, D]
         fixtures = nn.Dense(d, name="fixtures")(x.scene_obs[..., :NUM_FIXTURES])  # [B, H, D]
-        blocks = nn.Dense(d, name="block")(block_features(x.scene_obs))  # [B, H, 3, D], shared
-        layout = nn.Dense(d, name="layout")(x.layout)  # [B, H, D]
+        block_in, layout_in = block_features(x.scene_obs), x.layout  # [B, H, 3, 9], [B, H, 12]
+        if self.cfg.ee_relative:
+            # A grasp needs the block's offset from the tcp to about a centimetre; from absolute
+            # positions the network would have to subtract two tokens' features across attention.
+            block_in = jnp.concatenate([block_in, relative_positions(block_in[..., :3], x.robot_obs)], -1)
+            handles = x.layout.reshape(*x.layout.shape[:-1], LAYOUT_DIM // 3, 3)
+            layout_in = jnp.concatenate(
+                [layout_in, relative_positions(handles, x.robot_obs).reshape(x.layout.shape)], -1
+            )
+        blocks = nn.Dense(d, name="block")(block_in)  # [B, H, 3, D], shared
+        layout = nn.Dense(d, name="layout")(layout_in)  # [B, H, D]
         frame = jnp.concatenate([robot[:, :, None], fixtures[:, :, None], blocks, layout[:, :, None]], axis=2)
         types = self.param("type_embedding", nn.initializers.normal(0.02), (_NUM_TYPES, d))
         frames = self.param("frame_embedding", nn.initializers.normal(0.02), (h, d))
@@ -382,8 +404,14 @@ def check_params(params: Params, cfg: ModelConfig, history: int | None = None) -
     width = params["encoders"]["frame_embedding"].shape[1]
     h = params["encoders"]["frame_embedding"].shape[0]
     layers = sum(k.startswith("block_") for k in params["backbone"])
-    got = {"width": width, "history": h, "num_layers": layers}
-    want = {"width": cfg.width, "history": cfg.history, "num_layers": cfg.num_layers}
+    rel = params["encoders"]["block"]["kernel"].shape[0] > 9
+    got = {"width": width, "history": h, "num_layers": layers, "ee_relative": rel}
+    want = {
+        "width": cfg.width,
+        "history": cfg.history,
+        "num_layers": cfg.num_layers,
+        "ee_relative": cfg.ee_relative,
+    }
     if got != want:
         raise ValueError(f"params do not match ModelConfig: params have {got}, config says {want}")
     if history is not None and history != cfg.history:

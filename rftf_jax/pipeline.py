@@ -44,8 +44,9 @@ class Preset:
       demo_chains: also demonstrate the tasks that need a prefix chain (`demos.DemoConfig.chains`).
       demo_single_program: one compiled demonstration rollout per dataset
         (`demos.DemoConfig.single_program`; pays on a GPU, not on a CPU).
-      demo_expert: the expert's options for demonstrations (`demos.DemoConfig.expert`): action noise
-        and goal jitter, so BC sees states off the clean path with the expert's corrections.
+      demo_expert: the expert's options for demonstrations (`demos.DemoConfig.expert`), e.g. goal
+        jitter; demo_exec_noise: execution noise (`demos.DemoConfig.exec_noise`, DART). Both put BC's
+        states off the clean path, with the expert's corrections from there as labels.
       bc: the default base policy's training; bc_budgets: demonstrations per task of extra BC runs for
         the budget curve (the default base uses every demonstration).
       value: the value model's training.
@@ -70,11 +71,15 @@ class Preset:
     eval_seeds: tuple[int, ...]
     eval_max_steps: int
     task_episodes: int
+    demo_exec_noise: float = 0.0
 
 
-# 3 tasks in scene A on the CPU (docs/results.md): clean demonstrations gave BC 33% closed-loop
-# success, these 50% (open_drawer 0 -> 31%, move_slider_left 0 -> 19%, turn_on_led 100%)
-DEMO_NOISE = experts.ExpertConfig(action_noise=0.15, goal_jitter=0.01)
+# CPU checks in scene A (docs/results.md): on 3 handle/button tasks, demonstrations with noise on the
+# recorded actions gave BC 50% closed-loop success against 33% clean; on 3 block tasks, with
+# tcp-relative inputs, executing the noise and recording the clean action (DART) did as well as
+# recording it (14.6% / 12.5% at 120 steps), with clean labels; so DART, with the goals jittered.
+DEMO_NOISE = experts.ExpertConfig(goal_jitter=0.01)
+DEMO_EXEC_NOISE = 0.15
 
 
 def _tiny() -> Preset:
@@ -89,6 +94,7 @@ def _tiny() -> Preset:
         demo_chains=False,
         demo_single_program=False,
         demo_expert=DEMO_NOISE,
+        demo_exec_noise=DEMO_EXEC_NOISE,
         bc=bc.BCConfig(batch=64, lr=1e-3, steps=1000, save_every=500, model=m),
         bc_budgets=(),
         value=value_train.ValueTrainConfig(windows=8, lr=1e-3, epochs=2, steps_per_epoch=50, model=m),
@@ -116,6 +122,7 @@ def _paper() -> Preset:
         demo_chains=True,
         demo_single_program=True,  # H200: 2 programs compiled in ~230 s of the 265 s of demos-ABC
         demo_expert=DEMO_NOISE,
+        demo_exec_noise=DEMO_EXEC_NOISE,
         # lr 1e-3 and 3x the steps of the first GPU run (4000 at 3e-4 left the policy under 1%); the
         # mean-regression loss is BCConfig's default (bc.py). H200: 70-115 s a run, compile included.
         bc=bc.BCConfig(batch=256, lr=1e-3, steps=12_000, save_every=4000, model=m),
@@ -316,6 +323,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             seed=seed * 1000 + seed_offset,
             impl=impl,
             expert=preset.demo_expert,
+            exec_noise=preset.demo_exec_noise,
             single_program=preset.demo_single_program,
         )
         path = root / "demos" / scenes

@@ -26,6 +26,11 @@ against it. With
 `settle_steps = n > 0` the env first takes n resting steps (no motion, gripper open), unrecorded, and
 the settled state is the episode's s_0 and the rules' start state (its `step` counter is reset to 0).
 Every consumer (demonstrations, fine-tuning rollouts, `evaluate`) settles by the same SETTLE_STEPS.
+
+Execution noise (`exec_noise`, static, default 0): the env executes the policy's action plus Gaussian
+noise of that std on every dim but the last (the gripper), clipped to [-1, 1], while `actions`
+records the policy's own action. This is DART (Laskey et al., 2017) for demonstrations: the expert is
+pushed off its path and the dataset holds its correction from there, with clean labels.
 """
 
 from __future__ import annotations
@@ -86,6 +91,30 @@ def _select(pred, a, b):
     return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
 
 
+def _vary_with(tree, ref: jax.Array):
+    """`tree` unchanged in value, every leaf made to depend on the scalar `ref`.
+
+    Why: under `vmap`, a `lax.scan` / `fori_loop` whose carry starts with unbatched leaves (the
+    reset's constants: step 0, flags, parts of mjx.Data; a policy carry's zeros) that its body makes
+    batched is batched a second time (JAX's fixpoint over the carry), which doubles the tracing of
+    the body: on the 2-core CPU, settling 3 steps traced in 9.1 s instead of 4.9 s. With every leaf
+    batched from the start the body is batched once. `where(p, x, x)` keeps the bits (no -0.0 -> 0.0)
+    and XLA folds it away; env states go through `where_state` (Warp's shared contact buffers).
+    """
+    same = jnp.asarray(ref) == jnp.asarray(ref)
+    one = lambda x: where_state(same, x, x) if isinstance(x, EnvState) else jnp.where(same, x, x)
+    return jax.tree.map(one, tree, is_leaf=lambda x: isinstance(x, EnvState))
+
+
+def perturb(key: jax.Array, action: jax.Array, std: float) -> jax.Array:
+    """[A] -> [A]: `action` + N(0, std^2) on all dims but the last (gripper), clipped to [-1, 1]
+    (the executed action under `exec_noise`; std = 0 returns `action`)."""
+    if std <= 0:
+        return action
+    eps = std * jax.random.normal(jax.random.fold_in(key, 1), action.shape[:-1] + (action.shape[-1] - 1,))
+    return action.at[..., :-1].set(jnp.clip(action[..., :-1] + eps, -1.0, 1.0))
+
+
 def episode(
     env: PlaytableEnv,
     init: PolicyInit,
@@ -100,6 +129,7 @@ def episode(
     prefix_phrasing_ids: jax.Array | None = None,
     start_steps: int = 0,
     settle_steps: int = SETTLE_STEPS,
+    exec_noise: float = 0.0,
 ) -> tuple[Episodes, EnvState]:
     """One episode of one env (unbatched; `rollout` vmaps it). Returns the episode's arrays (without
     the batch axis) and the final env state.
@@ -107,12 +137,13 @@ def episode(
     prefix_task_ids: optional [K] int32 tasks to run unrecorded before `task_id` (-1 entries are
     skipped, so one batch can mix prefixes of different lengths); prefix_phrasing_ids: [K] their
     phrasings (None: each task's first training phrasing); start_steps (static): extra scan steps
-    for the prefix; settle_steps (static): resting steps after the reset. See the module docstring.
+    for the prefix; settle_steps (static): resting steps after the reset; exec_noise (static): std
+    of the execution noise. See the module docstring.
     """
     if prefix_task_ids is not None:
         return _prefixed_episode(
             env, init, act, key, scene_id, init_codes, task_id, phrasing_id, horizon,
-            prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps,
+            prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps, exec_noise,
         )  # fmt: skip
     k_reset, k_init, k_steps = jax.random.split(key, 3)
     s0 = settle(env, env.reset(k_reset, scene_id, init_codes), settle_steps)
@@ -121,7 +152,7 @@ def episode(
     def body(c, k):
         state, pcarry, done = c
         action, pcarry_next = act(k, task_id, phrasing_id, state, pcarry)
-        nxt = env.step(state, action)
+        nxt = env.step(state, perturb(k, action, exec_noise))
         ok = rules.success(task_id, s0.info, nxt.info) & ~nxt.diverged
         live = ~done
         state = where_state(live, nxt, state)
@@ -130,7 +161,7 @@ def episode(
         return (state, pcarry, done | ok), out
 
     (final, _, _), (obs, actions, live, ok) = jax.lax.scan(
-        body, (s0, carry0, jnp.bool_(False)), jax.random.split(k_steps, horizon)
+        body, _vary_with((s0, carry0, jnp.bool_(False)), s0.scene_id), jax.random.split(k_steps, horizon)
     )
     cat = lambda first, rest: jnp.concatenate([first[None], rest], axis=0)
     ep = Episodes(
@@ -157,13 +188,13 @@ def settle(env: PlaytableEnv, state: EnvState, n: int) -> EnvState:
         return state
     size = 8 if env.config.action_mode == "joint" else 7
     rest = jnp.zeros(size, jnp.float32).at[-1].set(1.0)
-    state = jax.lax.fori_loop(0, n, lambda _, s: env.step(s, rest), state)
+    state = jax.lax.fori_loop(0, n, lambda _, s: env.step(s, rest), _vary_with(state, state.scene_id))
     return state.replace(step=jnp.zeros_like(state.step))
 
 
 def _prefixed_episode(
     env, init, act, key, scene_id, init_codes, task_id, phrasing_id, horizon,
-    prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps,
+    prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps, exec_noise=0.0,
 ):  # fmt: skip
     """`episode` after unrecorded prefix tasks (see the module docstring)."""
     task_id = jnp.asarray(task_id, jnp.int32)
@@ -199,7 +230,7 @@ def _prefixed_episode(
         k_act, k_new = jax.random.split(k)
         task_now, phr_now = current(stage)
         action, pcarry_next = act(k_act, task_now, phr_now, state, pcarry)
-        nxt = env.step(state, action)
+        nxt = env.step(state, perturb(k_act, action, exec_noise))
         ok = rules.success(task_now, start_info, nxt.info) & ~nxt.diverged
         live = ~done
         recording = live & (stage >= n_prefix)
@@ -219,7 +250,7 @@ def _prefixed_episode(
         return (state, pcarry, stage, start_info, n_rec, t_start, done), out
 
     total = horizon + start_steps
-    c0 = (s0, carry0, stage0, s0.info, jnp.int32(0), t_start0, jnp.bool_(False))
+    c0 = _vary_with((s0, carry0, stage0, s0.info, jnp.int32(0), t_start0, jnp.bool_(False)), s0.scene_id)
     xs = (jnp.arange(total, dtype=jnp.int32), jax.random.split(k_steps, total))
     (final, _, _, _, n_rec, t_start, _), (obs, actions, ok) = jax.lax.scan(body, c0, xs)
     cat = lambda first, rest: jnp.concatenate([first[None], rest], axis=0)
@@ -260,16 +291,20 @@ def rollout(
     prefix_phrasing_ids: jax.Array | None = None,
     start_steps: int = 0,
     settle_steps: int = SETTLE_STEPS,
+    exec_noise: float = 0.0,
 ) -> tuple[Episodes, EnvState]:
     """B episodes at once: scene_ids, task_ids, phrasing_ids [B] int32, init_codes [B, 8] int32;
     optionally prefix_task_ids (and prefix_phrasing_ids) [B, K] int32 (see `episode`).
-    Pure; jit it with `horizon`, `start_steps` and `settle_steps` static (see `make_rollout`)."""
+    Pure; jit it with `horizon`, `start_steps`, `settle_steps` and `exec_noise` static (see
+    `make_rollout`)."""
     keys = jax.random.split(key, scene_ids.shape[0])
     if prefix_task_ids is None:
-        fn = lambda k, s, i, t, p: episode(env, init, act, k, s, i, t, p, horizon, settle_steps=settle_steps)
+        fn = lambda k, s, i, t, p: episode(
+            env, init, act, k, s, i, t, p, horizon, settle_steps=settle_steps, exec_noise=exec_noise
+        )
         return jax.vmap(fn)(keys, scene_ids, init_codes, task_ids, phrasing_ids)
     fn = lambda k, s, i, t, p, pt, pp: episode(
-        env, init, act, k, s, i, t, p, horizon, pt, pp, start_steps, settle_steps
+        env, init, act, k, s, i, t, p, horizon, pt, pp, start_steps, settle_steps, exec_noise
     )
     return jax.vmap(fn)(
         keys, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids, prefix_phrasing_ids
@@ -283,6 +318,7 @@ def make_rollout(
     horizon: int,
     start_steps: int = 0,
     settle_steps: int = SETTLE_STEPS,
+    exec_noise: float = 0.0,
 ):
     """`rollout` jitted for one env, policy and horizon: (key, scene_ids, init_codes, task_ids,
     phrasing_ids[, prefix_task_ids[, prefix_phrasing_ids]]) -> (Episodes, final EnvState).
@@ -293,7 +329,7 @@ def make_rollout(
     ):
         return rollout(
             env, init, act, key, scene_ids, init_codes, task_ids, phrasing_ids, horizon,
-            prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps,
+            prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps, exec_noise,
         )  # fmt: skip
 
     return jax.jit(run)

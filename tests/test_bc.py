@@ -1,9 +1,12 @@
 """Behaviour cloning on a tiny synthetic dataset: the loss falls, resuming continues exactly."""
 
 import dataclasses
+import json
+import shutil
 
 import jax
 import numpy as np
+import optax
 import pytest
 
 from rftf_jax import bc, checkpoint, data, models
@@ -62,14 +65,57 @@ def test_a_few_steps_lower_the_loss(dataset, tmp_path):
 
 
 def test_resume_continues_step_count_and_optimizer(dataset, tmp_path):
-    straight = bc.train_bc(CFG, dataset, tmp_path / "a", progress=False)
-    half = bc.train_bc(bc.BCConfig(**{**CFG.__dict__, "steps": 30}), dataset, tmp_path / "b", progress=False)
+    # a constant learning rate, so that a run of 30 steps asked for 30 more is the run of 60
+    cfg = dataclasses.replace(CFG, schedule="constant")
+    straight = bc.train_bc(cfg, dataset, tmp_path / "a", progress=False)
+    half = bc.train_bc(dataclasses.replace(cfg, steps=30), dataset, tmp_path / "b", progress=False)
     assert half["resumed_from"] == 0 and checkpoint.latest_step(tmp_path / "b") == 30
-    resumed = bc.train_bc(CFG, dataset, tmp_path / "b", progress=False)
+    resumed = bc.train_bc(cfg, dataset, tmp_path / "b", progress=False)
     assert resumed["resumed_from"] == 30 and checkpoint.latest_step(tmp_path / "b") == 60
     assert straight["metrics"]["nll"] == pytest.approx(resumed["metrics"]["nll"], rel=1e-5)
     with pytest.raises(ValueError, match="lr"):
-        bc.train_bc(bc.BCConfig(**{**CFG.__dict__, "lr": 1e-4}), dataset, tmp_path / "b", progress=False)
+        bc.train_bc(dataclasses.replace(cfg, lr=1e-4), dataset, tmp_path / "b", progress=False)
+
+
+def test_an_interrupted_cosine_run_resumes_exactly(dataset, tmp_path):
+    """The schedule's position travels in the optimiser state: a run cut after its step-30
+    checkpoint and started again ends where the uninterrupted one does."""
+    straight = bc.train_bc(CFG, dataset, tmp_path / "a", progress=False)
+    bc.train_bc(CFG, dataset, tmp_path / "b", progress=False)
+    shutil.rmtree(tmp_path / "b" / "60")  # as if killed before its last checkpoint
+    resumed = bc.train_bc(CFG, dataset, tmp_path / "b", progress=False)
+    assert resumed["resumed_from"] == 30
+    assert straight["metrics"]["nll"] == pytest.approx(resumed["metrics"]["nll"], rel=1e-5)
+
+
+def test_the_optimizer_warms_up_decays_and_clips():
+    cfg = bc.BCConfig(lr=1e-3, steps=1000, warmup=50, model=models.ModelConfig.tiny())
+    params = {"w": jax.numpy.zeros(3)}
+    tx = bc.make_optimizer(cfg)
+    state = tx.init(params)
+    lrs = []
+    for _ in range(1000):
+        updates, state = tx.update({"w": jax.numpy.asarray([1e6, 0.0, 0.0])}, state, params)
+        lrs.append(-float(updates["w"][0]))  # Adam's step on a constant gradient is ~ lr
+    assert lrs[0] < 1e-4 and lrs[49] == pytest.approx(1e-3, rel=0.05)  # warm-up
+    assert lrs[500] < lrs[49] and lrs[-1] < 2e-5  # cosine decay to 1%
+    # clipping runs first in the chain: its (empty) state comes before Adam's
+    assert isinstance(state, tuple) and len(state) == 2 and state[0] == optax.EmptyState()
+    unclipped = bc.make_optimizer(dataclasses.replace(cfg, clip_norm=None)).init(params)
+    assert len(jax.tree.leaves(unclipped)) == len(jax.tree.leaves(state))
+    with pytest.raises(ValueError, match="schedule"):
+        bc.BCConfig(schedule="linear")
+
+
+def test_a_checkpoint_from_before_the_schedule_still_loads(dataset, tmp_path):
+    old = dataclasses.replace(CFG, steps=30, schedule="constant", clip_norm=None)
+    bc.train_bc(old, dataset, tmp_path / "p", progress=False)
+    path = tmp_path / "p" / "config.json"
+    saved = json.loads(path.read_text())
+    new_keys = ("schedule", "warmup", "clip_norm")
+    path.write_text(json.dumps({k: v for k, v in saved.items() if k not in new_keys}))
+    params, mcfg = bc.load_policy(tmp_path / "p")
+    assert mcfg == CFG.model and "action" in params
 
 
 def test_a_checkpoint_loads_as_a_greedy_policy(dataset, tmp_path):

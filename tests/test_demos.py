@@ -39,9 +39,9 @@ def fake_runner(T: int, seen: dict | None = None):
     rows of each batch diverged; `seen` records the expert functions it was built with and the
     program (prefix class) each batch asked for."""
 
-    def make(env, init, act, horizon, start_steps, settle_steps):
+    def make(env, init, act, horizon, start_steps, settle_steps, exec_noise=0.0):
         if seen is not None:
-            seen["fns"] = (init, act)
+            seen["fns"], seen["exec_noise"] = (init, act), exec_noise
 
         def run(key, scene_ids, init_codes, task_ids, phrasing_ids, prefix_task_ids, cls=None):
             if seen is not None:
@@ -87,11 +87,15 @@ def test_expert_options_reach_the_expert_and_the_dataset(tmp_path, monkeypatch):
     seen = {}
     monkeypatch.setattr(demos, "_runner", fake_runner(4, seen))
     noisy = experts.ExpertConfig(action_noise=0.2, goal_jitter=0.01)
-    cfg = demos.DemoConfig(scenes="A", episodes=2, batch=2, horizon=4, chains=False, expert=noisy)
+    cfg = demos.DemoConfig(
+        scenes="A", episodes=2, batch=2, horizon=4, chains=False, expert=noisy, exec_noise=0.1
+    )
     demos.generate(cfg, str(tmp_path / "d"), env=FAKE_ENV)
     assert seen["fns"] == experts.as_policy(noisy) and seen["fns"] != experts.as_policy()
-    recorded = data.Dataset.open(tmp_path / "d").meta["config"]["expert"]
-    assert recorded["action_noise"] == 0.2 and recorded["goal_jitter"] == 0.01
+    assert seen["exec_noise"] == 0.1
+    meta = data.Dataset.open(tmp_path / "d").meta["config"]
+    assert meta["expert"]["action_noise"] == 0.2 and meta["expert"]["goal_jitter"] == 0.01
+    assert meta["exec_noise"] == 0.1
     with pytest.raises(ValueError, match="not the expert functions given"):
         demos.generate(cfg, str(tmp_path / "e"), press_init, press_act, env=FAKE_ENV)
     with pytest.raises(ValueError, match="both"):

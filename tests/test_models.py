@@ -1,5 +1,6 @@
 """rftf_jax.models: shapes, parameter groups, value init from the policy, freezing, log-probs."""
 
+import dataclasses
 import functools
 import math
 
@@ -259,3 +260,22 @@ def test_single_frame_and_config_checks(policy):
         jax.eval_shape(functools.partial(models.policy_apply, cfg=CFG), policy, x)
     with pytest.raises(ValueError, match="multiple of num_heads"):
         models.ModelConfig(width=30, num_heads=4)
+
+
+def test_ee_relative_features_and_old_configs():
+    x = models.PolicyInput.single_frame(
+        jnp.zeros((2, 384)), jnp.zeros((2, 15)), jnp.zeros((2, 24)), jnp.zeros((2, 12))
+    )
+    absolute = models.ModelConfig.tiny(ee_relative=False)
+    params = jax.eval_shape(lambda k: models.init_policy(k, absolute), jax.random.PRNGKey(0))
+    assert params["encoders"]["block"]["kernel"].shape[0] == 9
+    with pytest.raises(ValueError, match="ee_relative"):
+        jax.eval_shape(functools.partial(models.policy_apply, cfg=models.ModelConfig.tiny()), params, x)
+    # a config.json written before the field existed describes params made without it
+    saved = {k: v for k, v in dataclasses.asdict(absolute).items() if k != "ee_relative"}
+    assert models.ModelConfig.from_dict(saved) == absolute
+    assert models.ModelConfig.from_dict(dataclasses.asdict(models.ModelConfig())).ee_relative
+    # (point - tcp) * REL_SCALE, per point
+    robot = jnp.zeros(15).at[:3].set(jnp.asarray([0.1, -0.2, 0.5]))
+    pts = jnp.asarray([[0.1, -0.2, 0.5], [0.2, -0.2, 0.45]])
+    np.testing.assert_allclose(models.relative_positions(pts, robot), [[0, 0, 0], [1.0, 0, -0.5]], atol=1e-6)

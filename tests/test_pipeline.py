@@ -57,6 +57,8 @@ def test_presets():
     assert paper.ppo.eta_success == 0.25 and paper.ppo.eta_failure == 1.0
     v = paper.value  # the paper's 4 x 8 windows and lr 1e-5; 30 passes over our smaller dataset
     assert (v.windows, v.lr, v.epochs, v.steps_per_epoch) == (32, 1e-5, 30, None)
+    # demonstrations: DART's execution noise with clean labels, jittered goals (docs/results.md)
+    assert paper.demo_exec_noise == pipeline.DEMO_EXEC_NOISE > 0 and paper.demo_expert.action_noise == 0
     for p in (tiny, paper):
         assert (p.ppo.num_envs * p.ppo.horizon) % p.ppo.minibatches == 0
 

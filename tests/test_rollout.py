@@ -98,3 +98,42 @@ def test_a_diverged_episode_is_flagged_and_fails(episodes):
     frames = np.asarray(eps.robot_obs[0])
     assert np.isfinite(frames).all()
     np.testing.assert_array_equal(frames[6:], np.broadcast_to(frames[5], frames[6:].shape))
+
+
+class _Recording:
+    """The env, writing the action it executes into the first 7 robot_obs entries of the next frame."""
+
+    def __init__(self, env):
+        self.env, self.config = env, env.config
+
+    def reset(self, *args):
+        return self.env.reset(*args)
+
+    def step(self, state, action):
+        nxt = self.env.step(state, action)
+        return nxt.replace(obs=nxt.obs.replace(robot_obs=nxt.obs.robot_obs.at[:7].set(action)))
+
+
+def test_exec_noise_perturbs_what_runs_not_what_is_recorded():
+    std = 0.2
+    run = rollout.make_rollout(_Recording(make_env("ABCD")), press_init, press_act, 12, exec_noise=std)
+    tasks = jnp.asarray([TASK_NAMES.index("open_drawer")] * 2, jnp.int32)
+    eps, _ = run(
+        jax.random.PRNGKey(0), jnp.asarray([3, 1], jnp.int32), jnp.tile(jnp.asarray(INIT), (2, 1)),
+        tasks, jnp.asarray([0, 1], jnp.int32),
+    )  # fmt: skip
+    recorded, executed = np.asarray(eps.actions), np.asarray(eps.robot_obs[:, 1:, :7])
+    # the record is the policy's own action: the servo's, inside [-1, 1] and its gripper command
+    assert np.all(recorded[..., 6] == -1.0) and np.all(executed[..., 6] == -1.0)
+    noise = (executed - recorded)[..., :6]
+    unclipped = np.abs(executed[..., :6]) < 1.0
+    assert np.all(np.abs(executed[..., :6]) <= 1.0)
+    assert np.all(np.abs(noise[unclipped]) > 0)
+    assert 0.5 * std < noise[unclipped].std() < 1.5 * std
+
+
+def test_perturb_leaves_the_gripper_and_is_off_at_zero():
+    a = jnp.asarray([0.1, -0.2, 0.95, 0.0, 0.3, -1.0, 1.0])
+    np.testing.assert_array_equal(rollout.perturb(jax.random.PRNGKey(1), a, 0.0), a)
+    b = np.asarray(rollout.perturb(jax.random.PRNGKey(1), a, 0.5))
+    assert b[6] == 1.0 and np.all(np.abs(b) <= 1.0) and not np.allclose(b[:6], a[:6])

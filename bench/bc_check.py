@@ -35,8 +35,9 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=3000, help="BC optimiser steps")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--mean-weight", default="30", help="bc.BCConfig.mean_weight, or 'none'")
-    p.add_argument("--schedule", default="cosine", choices=("cosine", "constant"), help="BCConfig.schedule")
-    p.add_argument("--clip-norm", default="1", help="bc.BCConfig.clip_norm, or 'none'")
+    p.add_argument("--schedule", default="constant", choices=("cosine", "constant"), help="BCConfig.schedule")
+    p.add_argument("--clip-norm", default="none", help="bc.BCConfig.clip_norm, or 'none'")
+    p.add_argument("--gripper-lookahead", type=int, default=0, help="0 off (BCConfig default 3)")
     p.add_argument("--eval-episodes", type=int, default=16, help="per task and phrasing split")
     p.add_argument("--action-noise", type=float, default=0.0, help="experts.ExpertConfig.action_noise")
     p.add_argument("--goal-jitter", type=float, default=0.0, help="experts.ExpertConfig.goal_jitter (m)")
@@ -96,9 +97,11 @@ def main(argv=None) -> int:
     bc_seed = args.seed if args.bc_seed is None else args.bc_seed
     clip = None if args.clip_norm.lower() == "none" else float(args.clip_norm)
     bcfg = bc.BCConfig(batch=256, lr=args.lr, steps=args.steps, save_every=args.steps, seed=bc_seed,
-                       model=mcfg, mean_weight=weight, schedule=args.schedule, clip_norm=clip)  # fmt: skip
+                       model=mcfg, mean_weight=weight, schedule=args.schedule, clip_norm=clip,
+                       gripper_lookahead=args.gripper_lookahead)  # fmt: skip
     obs = "abs" if args.absolute_obs else "rel"
     opt = f"{args.schedule}_clip{args.clip_norm}"
+    opt += f"_ga{args.gripper_lookahead}" if args.gripper_lookahead else ""
     ckpt = out / f"bc_{obs}_{opt}_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}_seed{bc_seed}_{path.name}"
     bc_info = bc.train_bc(bcfg, path, ckpt)
     params, _ = bc.load_policy(ckpt)

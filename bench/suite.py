@@ -4,13 +4,15 @@ tiny CPU check.
     python bench/suite.py --preset gpu --out-dir OUT/bench       # ~5-6 min on one H100
     python bench/suite.py --preset cpu --out-dir /tmp/bench       # tiny sizes, to see that it all runs
 
-Two groups, each run by benchlib.run_jobs (every job its own process; a group's jobs compile at once,
-then run one at a time, alone on the device):
+Two groups, each run by benchlib.run_jobs (every job its own process; jobs compile in waves of at most
+--wave processes at once, then run one at a time, alone on the device; on 2026-12-16 an H200 host
+compiling all 14 pipeline jobs at once finished 6 in 290 s: XLA's GPU compiler runs a thread pool per
+process, so many at once starve each other):
   1. the fine-tuning budget (1000 episodes: 1 iteration of 1000 envs x 360 steps) and the 1000-chain
      evaluation (360 steps a subtask), both timed end to end from process start, compile included;
      the two compile side by side (2 of 16 cores), then run one after the other.
-  2. the pipeline at 4096 envs x 100 steps (physics, env, rollout, value, iteration: the >= 0.75
-     ratio), the sweep of physics and iteration over 1024..32768 envs at 25 steps, and one traced
+  2. the pipeline at 4096 envs x 100 steps (physics and iteration first: the >= 0.75 ratio; then env,
+     rollout, value), the sweep of physics and iteration over 1024..32768 envs at 25 steps, and one traced
      iteration (the profile).
 Writes into --out-dir: finetune_budget.json, eval_1000.json, pipeline.json (rows, ratios, the sweep),
 suite.json (every job's state, times, log tail) and profile_iteration.tar.gz (the jax.profiler trace,
@@ -32,12 +34,14 @@ import benchlib
 import pipeline
 
 BENCH = Path(__file__).resolve().parent
+# the two rows of the >= 0.75 goal first, so a deadline cuts the others
+RATIO_FIRST = ["physics", "iteration", "env", "rollout", "value"]
 
 PRESETS = {
     "gpu": {
         "budget": ["--episodes", "1000", "--num-envs", "1000", "--horizon", "360"],
         "eval": ["--num-sequences", "1000", "--max-steps", "360"],
-        "main": {"num_envs": 4096, "horizon": 100, "what": list(pipeline.WHATS)},
+        "main": {"num_envs": 4096, "horizon": 100, "what": RATIO_FIRST},
         "sweep": {"sizes": [1024, 4096, 16384, 32768], "horizon": 25, "what": ["physics", "iteration"]},
         "profile": {"num_envs": 4096, "horizon": 25},
         "common": ["--reps", "2", "--max-timed-s", "8", "--max-minibatch", "102400"],
@@ -95,7 +99,10 @@ def main(argv=None) -> int:
     p.add_argument("--grace", type=float, default=90.0, help="a running job is killed this long after")
     p.add_argument("--checkpoint", default=None, help="a policy checkpoint for every benchmark")
     p.add_argument("--skip", default="", help="comma list of groups to leave out: end2end,pipeline")
+    p.add_argument("--wave", type=int, default=4, help="jobs compiling at once")
     args = p.parse_args(argv)
+    if args.wave < 1:
+        p.error("--wave must be >= 1")
     pre = PRESETS[args.preset]
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -103,15 +110,24 @@ def main(argv=None) -> int:
     model = pre["model"] + (["--checkpoint", args.checkpoint] if args.checkpoint else [])
     skip = set(filter(None, args.skip.split(",")))
     suite = {"preset": args.preset, "deadline_s": args.deadline, "grace_s": args.grace, "groups": {}}
-    run = lambda jobs, tmp, allocator: benchlib.run_jobs(
-        jobs,
-        log_dir=tmp,
-        parallel=True,
-        deadline_s=args.deadline,
-        grace_s=args.grace,
-        t_start=t0,
-        allocator=allocator,
-    )
+
+    def run(jobs, tmp, allocator):
+        statuses = []
+        for i in range(0, len(jobs), args.wave):
+            wave = jobs[i : i + args.wave]
+            if time.monotonic() - t0 > args.deadline:  # a wave would compile past it for nothing
+                statuses += [{"job": j.name, "argv": j.argv, "out": j.out, "state": "skipped"} for j in wave]
+                continue
+            statuses += benchlib.run_jobs(
+                wave,
+                log_dir=tmp,
+                parallel=True,
+                deadline_s=args.deadline,
+                grace_s=args.grace,
+                t_start=t0,
+                allocator=allocator,
+            )
+        return statuses
 
     with tempfile.TemporaryDirectory(prefix="bench_suite_") as tmp:
         if "end2end" not in skip:

@@ -48,7 +48,14 @@ class BCConfig:
       `steps`) or "constant". The schedule's step count lives in the optimiser state, so a resumed
       run continues it; a run resumed with a larger `steps` follows, from its current step, the
       decay to the new end (its learning rate jumps up to that curve).
+    gripper_lookahead: label the gripper with the first close among the next this many commands
+      (`data.ChunkSampler`); 0 labels each step with its own command. 3 lifted three block tasks in
+      scene A from 29% / 27% to 48% / 40% (train / eval phrasings, two seeds each, CPU,
+      docs/results.md): without it the policy stopped millimetres from the block and never closed.
     clip_norm: clip gradients to this global norm (None: no clipping).
+      Both off by default: on 3 block tasks in scene A (CPU, docs/results.md) the cosine decay with
+      clipping fitted the training batches better and did worse in closed loop (5% against 23% and
+      32% for two seeds at a constant rate).
     """
 
     batch: int = 256
@@ -60,9 +67,10 @@ class BCConfig:
     model: models.ModelConfig = models.ModelConfig()
     demos_per_task: int | None = None
     mean_weight: float | None = 30.0
-    schedule: str = "cosine"
+    schedule: str = "constant"
     warmup: int = 500
-    clip_norm: float | None = 1.0
+    clip_norm: float | None = None
+    gripper_lookahead: int = 3
 
     def __post_init__(self):
         if self.schedule not in ("cosine", "constant"):
@@ -144,7 +152,10 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
             print(f"resuming from step {int(state.step)} in {out_dir}")
     start = int(state.step)
     subset = None if cfg.demos_per_task is None else ds.first_per_task("train", cfg.demos_per_task)
-    sampler = data.ChunkSampler(ds, "train", cfg.model.history, batch_size=cfg.batch, episodes=subset)
+    sampler = data.ChunkSampler(
+        ds, "train", cfg.model.history, batch_size=cfg.batch, episodes=subset,
+        gripper_lookahead=cfg.gripper_lookahead,
+    )  # fmt: skip
     step_fn = make_train_step(cfg, tx, table)
     params, opt_state = state.params, state.opt_state
     metrics = {}

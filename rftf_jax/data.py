@@ -901,6 +901,11 @@ class ChunkSampler(_Sampler):
       robot_obs, scene_obs, layout: float32 [B, H, d]; frame: int32 [B, H]; valid: bool [B, H]
       action: float32 [B, 7], a_t at the window's last frame
       episode, length, task, phrasing: int32 [B]
+
+    ``gripper_lookahead = k > 0`` labels the gripper with the first close command among a_t..a_{t+k}
+    (the minimum, a close being -1): closing is anticipated by k steps, opening is not delayed. Why:
+    the expert closes at one exact pose, so the frames just before it, nearly the same state, say
+    "open", and a policy a few millimetres off never closes (seen on the CPU: 3 of 5 failed lifts).
     """
 
     def __init__(
@@ -913,6 +918,7 @@ class ChunkSampler(_Sampler):
         successful_only: bool = True,
         seed: int = 0,
         episodes: np.ndarray | None = None,
+        gripper_lookahead: int = 0,
     ):
         if history < 1 or batch_size < 1:
             raise ValueError(f"history and batch_size must be >= 1, got {history}, {batch_size}")
@@ -927,6 +933,9 @@ class ChunkSampler(_Sampler):
                 raise ValueError(f"{dataset.path}: the chosen episode subset is empty")
         self._cum_steps = np.cumsum(dataset.lengths[self.episodes].astype(np.int64))
         self._rng = np.random.default_rng(seed)
+        if gripper_lookahead < 0:
+            raise ValueError(f"gripper_lookahead must be >= 0, got {gripper_lookahead}")
+        self.gripper_lookahead = int(gripper_lookahead)
 
     def sample(self) -> dict[str, np.ndarray]:
         ds, h, b = self.dataset, self.history, self.batch_size
@@ -938,7 +947,12 @@ class ChunkSampler(_Sampler):
         valid = raw >= 0
         frame = np.maximum(raw, 0)
         out = _gather_obs(ds, ds.obs_offsets[eps][:, None] + frame)
-        action = np.asarray(ds.field(ACTION_FIELD)[ds.act_offsets[eps] + t])
+        actions = ds.field(ACTION_FIELD)
+        action = np.array(actions[ds.act_offsets[eps] + t])
+        if self.gripper_lookahead:
+            last = ds.lengths[eps][:, None] - 1
+            ahead = np.minimum(t[:, None] + np.arange(self.gripper_lookahead + 1), last)
+            action[:, -1] = np.asarray(actions[ds.act_offsets[eps][:, None] + ahead, -1]).min(axis=1)
         out.update(
             frame=frame.astype(np.int32),
             valid=valid,

@@ -65,7 +65,8 @@ def test_a_few_steps_lower_the_loss(dataset, tmp_path):
 
 
 def test_resume_continues_step_count_and_optimizer(dataset, tmp_path):
-    # a constant learning rate, so that a run of 30 steps asked for 30 more is the run of 60
+    # a constant learning rate (the default), so that a run of 30 steps asked for 30 more is the
+    # run of 60
     cfg = dataclasses.replace(CFG, schedule="constant")
     straight = bc.train_bc(cfg, dataset, tmp_path / "a", progress=False)
     half = bc.train_bc(dataclasses.replace(cfg, steps=30), dataset, tmp_path / "b", progress=False)
@@ -80,16 +81,19 @@ def test_resume_continues_step_count_and_optimizer(dataset, tmp_path):
 def test_an_interrupted_cosine_run_resumes_exactly(dataset, tmp_path):
     """The schedule's position travels in the optimiser state: a run cut after its step-30
     checkpoint and started again ends where the uninterrupted one does."""
-    straight = bc.train_bc(CFG, dataset, tmp_path / "a", progress=False)
-    bc.train_bc(CFG, dataset, tmp_path / "b", progress=False)
+    cfg = dataclasses.replace(CFG, schedule="cosine", warmup=10, clip_norm=1.0)
+    straight = bc.train_bc(cfg, dataset, tmp_path / "a", progress=False)
+    bc.train_bc(cfg, dataset, tmp_path / "b", progress=False)
     shutil.rmtree(tmp_path / "b" / "60")  # as if killed before its last checkpoint
-    resumed = bc.train_bc(CFG, dataset, tmp_path / "b", progress=False)
+    resumed = bc.train_bc(cfg, dataset, tmp_path / "b", progress=False)
     assert resumed["resumed_from"] == 30
     assert straight["metrics"]["nll"] == pytest.approx(resumed["metrics"]["nll"], rel=1e-5)
 
 
 def test_the_optimizer_warms_up_decays_and_clips():
-    cfg = bc.BCConfig(lr=1e-3, steps=1000, warmup=50, model=models.ModelConfig.tiny())
+    cfg = bc.BCConfig(
+        lr=1e-3, steps=1000, warmup=50, schedule="cosine", clip_norm=1.0, model=models.ModelConfig.tiny()
+    )
     params = {"w": jax.numpy.zeros(3)}
     tx = bc.make_optimizer(cfg)
     state = tx.init(params)

@@ -383,6 +383,20 @@ def test_chunk_sampler_windows_end_at_the_action_step(ds):
     assert not batch["valid"].all()
 
 
+def test_gripper_lookahead_anticipates_closing_only(ds):
+    k = 3
+    batch = D.ChunkSampler(ds, "train", 1, batch_size=256, seed=5, gripper_lookahead=k).sample()
+    for r in range(256):
+        ep, t = int(batch["episode"][r]), int(batch["frame"][r, -1])
+        acts = ds.episode(ep)["actions"]
+        np.testing.assert_array_equal(batch["action"][r, :6], acts[t, :6])  # the arm is a_t's
+        assert batch["action"][r, 6] == acts[t : t + k + 1, 6].min()  # clipped at the episode's end
+    assert (batch["action"][:, 6] < np.array([ds.episode(int(e))["actions"][int(f[-1]), 6]
+            for e, f in zip(batch["episode"], batch["frame"], strict=True)])).any()  # fmt: skip
+    with pytest.raises(ValueError, match="gripper_lookahead"):
+        D.ChunkSampler(ds, "train", 1, batch_size=4, gripper_lookahead=-1)
+
+
 def test_device_batches_streams_to_jax(ds):
     import jax
 

@@ -48,14 +48,14 @@ class BCConfig:
       `steps`) or "constant". The schedule's step count lives in the optimiser state, so a resumed
       run continues it; a run resumed with a larger `steps` follows, from its current step, the
       decay to the new end (its learning rate jumps up to that curve).
+    clip_norm: clip gradients to this global norm (None: no clipping). The schedule and clipping are
+      off by default: on 3 block tasks in scene A (CPU, docs/results.md) the cosine decay with
+      clipping fitted the training batches better and did worse in closed loop (5% against 24% and
+      32% for two seeds at a constant rate, train and eval phrasings averaged).
     gripper_lookahead: label the gripper with the first close among the next this many commands
-      (`data.ChunkSampler`); 0 labels each step with its own command. 3 lifted three block tasks in
-      scene A from 29% / 27% to 48% / 40% (train / eval phrasings, two seeds each, CPU,
-      docs/results.md): without it the policy stopped millimetres from the block and never closed.
-    clip_norm: clip gradients to this global norm (None: no clipping).
-      Both off by default: on 3 block tasks in scene A (CPU, docs/results.md) the cosine decay with
-      clipping fitted the training batches better and did worse in closed loop (5% against 23% and
-      32% for two seeds at a constant rate).
+      (`data.ChunkSampler`); 0 labels each step with its own command. 3 lifted the same three tasks
+      from 29% / 27% to 48% / 40% (train / eval phrasings, two seeds each): without it the policy
+      stopped millimetres from the block and never closed.
     """
 
     batch: int = 256

@@ -70,6 +70,7 @@ LAYOUT_DIM = 12
 NUM_BLOCKS = 3
 NUM_FIXTURES = 6  # slider, drawer, button, switch, lightbulb, LED: scene_obs[0:6]
 TOKENS_PER_FRAME = 3 + NUM_BLOCKS  # robot, fixtures, blocks (3), layout
+BLOCK_FEATURES = 9  # per block: pos (3), sin/cos euler (6); `block_features`
 # Metres -> input units of the tcp-relative positions: a grasp needs ~1 cm, which becomes 0.1.
 REL_SCALE = 10.0
 
@@ -404,7 +405,7 @@ def check_params(params: Params, cfg: ModelConfig, history: int | None = None) -
     width = params["encoders"]["frame_embedding"].shape[1]
     h = params["encoders"]["frame_embedding"].shape[0]
     layers = sum(k.startswith("block_") for k in params["backbone"])
-    rel = params["encoders"]["block"]["kernel"].shape[0] > 9
+    rel = params["encoders"]["block"]["kernel"].shape[0] > BLOCK_FEATURES
     got = {"width": width, "history": h, "num_layers": layers, "ee_relative": rel}
     want = {
         "width": cfg.width,

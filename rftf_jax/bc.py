@@ -54,7 +54,7 @@ class BCConfig:
       32% for two seeds at a constant rate, train and eval phrasings averaged).
     gripper_lookahead: label the gripper with the first close among the next this many commands
       (`data.ChunkSampler`); 0 labels each step with its own command. 3 lifted the same three tasks
-      from 29% / 27% to 48% / 40% (train / eval phrasings, two seeds each): without it the policy
+      from 29% / 27% to 49% / 39% (train / eval phrasings, two and three seeds): without it the policy
       stopped millimetres from the block and never closed.
     """
 

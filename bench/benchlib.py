@@ -495,7 +495,8 @@ def run_jobs(
 
     parallel: start all at once, barrier when all are compiled, then one at a time (else: one process
       after another, each alone from start to end).
-    deadline_s: seconds after `t_start` (default: now) after which no job starts (it is "skipped");
+    deadline_s: seconds after `t_start` (default: now) after which no job starts (it is "skipped";
+      in parallel mode none is started to compile either);
       a running job is killed at deadline_s + grace_s ("timeout").
     allocator: XLA_PYTHON_CLIENT_ALLOCATOR of parallel jobs ("platform": memory goes back on free;
       None: JAX's default pool, which has peak statistics). Parallel jobs never preallocate.
@@ -551,6 +552,11 @@ def run_jobs(
                 finish(i, proc, log_path, t_go, sampler)
         return statuses
 
+    if late():  # compiling now could only end in "skipped" at the barrier
+        for i, job in enumerate(jobs):
+            statuses[i]["state"] = "skipped"
+            print(f"{job.name}: skipped (deadline)", flush=True)
+        return statuses
     genv = dict(env, **{GATE_ENV: "1", "XLA_PYTHON_CLIENT_PREALLOCATE": "false"})
     if allocator:
         genv["XLA_PYTHON_CLIENT_ALLOCATOR"] = allocator

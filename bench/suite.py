@@ -114,12 +114,8 @@ def main(argv=None) -> int:
     def run(jobs, tmp, allocator):
         statuses = []
         for i in range(0, len(jobs), args.wave):
-            wave = jobs[i : i + args.wave]
-            if time.monotonic() - t0 > args.deadline:  # a wave would compile past it for nothing
-                statuses += [{"job": j.name, "argv": j.argv, "out": j.out, "state": "skipped"} for j in wave]
-                continue
             statuses += benchlib.run_jobs(
-                wave,
+                jobs[i : i + args.wave],
                 log_dir=tmp,
                 parallel=True,
                 deadline_s=args.deadline,

@@ -107,6 +107,7 @@ def test_runner_gates_orders_and_skips(tmp_path):
     assert "to the log" in (tmp_path / "logs" / "j0.log").read_text()
     late = benchlib.run_jobs(jobs[:1], log_dir=str(tmp_path / "logs2"), parallel=True, deadline_s=-1.0)
     assert late[0]["state"] == "skipped"
+    assert not (tmp_path / "logs2" / "j0.log").exists()  # not even started to compile
 
 
 @pytest.fixture(scope="module")

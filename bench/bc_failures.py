@@ -32,11 +32,13 @@ def main(argv=None) -> int:
     import numpy as np
 
     from rftf_jax import bc, evaluate, jaxcache, rollout
+    from rftf_jax.demos import COLORS
     from rftf_jax.envs import PlaytableEnv, make_env
+    from rftf_jax.models import NUM_FIXTURES
     from rftf_jax.tasks import symbolic
 
     jaxcache.enable()
-    colors = [c for c in ("red", "blue", "pink") if f"_{c}_" in args.task]
+    colors = [c for c in COLORS if f"_{c}_" in args.task]
     if args.task not in symbolic.TASK_IDS or not colors:
         p.error(f"{args.task!r} is not a block task")
     try:
@@ -50,12 +52,12 @@ def main(argv=None) -> int:
         [symbolic.TASK_IDS[args.task]], split=args.split,
     )  # fmt: skip
     eps = jax.tree.map(np.asarray, run(jax.random.PRNGKey(args.seed + 1), *setups)[0])
-    k = ("red", "blue", "pink").index(colors[0])
+    b0 = NUM_FIXTURES + 6 * COLORS.index(colors[0])  # the block's scene_obs: pos (3), euler (3)
     rows = []
     for i in range(args.episodes):
         n = int(eps.length[i])
         robot, scene, grip = eps.robot_obs[i, : n + 1], eps.scene_obs[i, : n + 1], eps.actions[i, :n, -1]
-        block = scene[:, 6 + 6 * k : 9 + 6 * k]
+        block = scene[:, b0 : b0 + 3]
         dist = np.linalg.norm(robot[:, :3] - block, axis=-1)
         closed = grip < 0
         t_close = int(np.argmax(closed)) if closed.any() else None
@@ -67,7 +69,7 @@ def main(argv=None) -> int:
             "close_steps": int(closed.sum()), "min_grip_width": round(float(robot[:, 6].min()), 4),
             "block_rise": round(float(block[:, 2].max() - block[0, 2]), 4),
             "tcp_yaw_start": round(float(robot[0, 5]), 2), "tcp_yaw_end": round(float(robot[-1, 5]), 2),
-            "block_yaw_start": round(float(scene[0, 6 + 6 * k + 5]), 2),
+            "block_yaw_start": round(float(scene[0, b0 + 5]), 2),
         })  # fmt: skip
         print(i, rows[-1])
     never = sum(r["t_first_close"] is None and not r["success"] for r in rows)

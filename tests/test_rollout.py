@@ -67,14 +67,18 @@ def test_success_ends_the_episode(episodes):
     assert eps.task_id.tolist() == [TASK_NAMES.index("turn_on_led"), TASK_NAMES.index("open_drawer")]
 
 
-class _Kicked:
-    """The env with a block velocity no integrator survives injected at step 5 in scene D only."""
+class _Wrapped:
+    """The env with its `step` replaced by a subclass."""
 
     def __init__(self, env):
         self.env, self.config = env, env.config
 
     def reset(self, *args):
         return self.env.reset(*args)
+
+
+class _Kicked(_Wrapped):
+    """The env with a block velocity no integrator survives injected at step 5 in scene D only."""
 
     def step(self, state, action):
         kick = (state.step == 5) & (state.scene_id == 3)
@@ -100,14 +104,8 @@ def test_a_diverged_episode_is_flagged_and_fails(episodes):
     np.testing.assert_array_equal(frames[6:], np.broadcast_to(frames[5], frames[6:].shape))
 
 
-class _Recording:
+class _Recording(_Wrapped):
     """The env, writing the action it executes into the first 7 robot_obs entries of the next frame."""
-
-    def __init__(self, env):
-        self.env, self.config = env, env.config
-
-    def reset(self, *args):
-        return self.env.reset(*args)
 
     def step(self, state, action):
         nxt = self.env.step(state, action)

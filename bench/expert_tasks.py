@@ -53,7 +53,6 @@ def main(argv=None) -> int:
         if unknown:
             p.error(f"unknown tasks {unknown}")
         tasks = [symbolic.TASK_IDS[t] for t in args.tasks]
-    env = make_env(args.scenes, impl=args.impl, config=EnvConfig(contact_caps=not args.no_caps))
     keys = jax.random.split(jax.random.PRNGKey(args.seed), len(args.scenes) + 1)
     parts = [
         evaluate.task_setups(k, args.episodes, [PlaytableEnv.scene_id(s)], tasks, split="eval")
@@ -61,6 +60,10 @@ def main(argv=None) -> int:
     ]
     setups = [jnp.concatenate(x) for x in zip(*parts, strict=True)]
     scene_ids, codes, tasks, lengths, phrasings = evaluate.single_task_chains(*setups)
+    # Warp sizes its contact buffer for the whole vmapped batch (EnvConfig.warp_max_envs)
+    n = int(scene_ids.shape[0])
+    cfg = EnvConfig(contact_caps=not args.no_caps, warp_max_envs=max(EnvConfig.warp_max_envs, n))
+    env = make_env(args.scenes, impl=args.impl, config=cfg)
     run = evaluate.make_evaluator(env, *experts.as_policy(), max_steps=args.max_steps)
     t0 = time.perf_counter()
     done, diverged = run(

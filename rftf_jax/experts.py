@@ -231,8 +231,9 @@ PROGRAMS: dict[str, list] = {
         _hold(BLOCK0, (0, 0, 0.1), yaw=PLACE),
     ],
     "push_side": _push(),
-    # open fingers across the push direction: a two-point pusher 8 cm wide keeps the block straight
-    "push_wide": _push(OPEN, PLACE),
+    # closed pads, finger axis across the push (open, they let a centred block pass between them:
+    # 1 of 8 on the CPU, 2-8% on an H100; closed, 17 of 24 over A-D on the CPU; docs/experts.md)
+    "push_into": _push(CLOSE, PLACE),
     "push_drag": [
         *_GRASP_BLOCK,
         _wp(BLOCK0, (0, 0, 0.006), grip=CLOSE, speed=0.5, tol=0.005, max_steps=10),
@@ -326,7 +327,7 @@ def _task_table():
         elif name == "unstack_block":
             p, k = "place", K_UNSTACK
         elif name == "push_into_drawer":
-            p, k = "push_wide", K_INTO
+            p, k = "push_into", K_INTO
         else:  # pragma: no cover
             raise AssertionError(name)
         prog.append(PROGRAM_NAMES.index(p))

@@ -317,3 +317,21 @@ def test_a_diverged_simulation_freezes_and_stays_flagged(fns, start):
             assert np.isfinite(np.asarray(x)).all()
     assert np.asarray(s2.step).tolist() == [2] * B
     assert not np.asarray(step(start, rest).diverged).any()
+
+
+def test_ik_posture_term_moves_only_in_the_null_space():
+    """dls_step's posture motion leaves the tcp's pose (to first order, up to the damping) where the
+    task alone puts it, and no posture gives the plain damped least-squares step."""
+    from rftf_jax.envs import controller
+
+    jac = jax.random.normal(jax.random.PRNGKey(0), (6, 7))
+    err = 0.01 * jax.random.normal(jax.random.PRNGKey(1), (6,))
+    posture = 0.05 * jax.random.normal(jax.random.PRNGKey(2), (7,))
+    plain = controller.dls_step(jac, err, 1e-3)
+    with_posture = controller.dls_step(jac, err, 1e-3, posture)
+    np.testing.assert_allclose(jac @ with_posture, jac @ plain, atol=1e-5)
+    null = jnp.linalg.svd(jac)[2][-1]  # [7] the arm's one redundant direction
+    np.testing.assert_allclose(with_posture - plain, null * (null @ posture), atol=1e-5)
+    assert float(jnp.abs(null @ posture)) > 1e-3  # so the comparison above is not of zeros
+    jjt = jac @ jac.T + 1e-6 * jnp.eye(6)
+    np.testing.assert_allclose(plain, jac.T @ jnp.linalg.solve(jjt, err), rtol=1e-5)

@@ -85,15 +85,20 @@ def rotation_error(target: jax.Array, current: jax.Array) -> jax.Array:
     return skew * scale
 
 
-def dls_step(jac: jax.Array, error: jax.Array, damping: float) -> jax.Array:
-    """Damped least squares: dq = J^T (J J^T + damping^2 I)^-1 e.
+def dls_step(jac: jax.Array, error: jax.Array, damping: float, posture: jax.Array | None = None) -> jax.Array:
+    """Damped least squares, with an optional secondary motion in the task's null space:
+    dq = J+ e + (I - J+ J) p,  J+ = J^T (J J^T + damping^2 I)^-1.
 
     Args:
       jac: [6, n] task Jacobian (3 translational rows, then 3 rotational).
       error: [6] task-space error (position, then axis-angle).
       damping: the damping lambda (metres-equivalent); keeps dq bounded near singularities.
+      posture: [n] joint displacement wanted besides the task (e.g. towards a rest pose), applied
+        only as far as it leaves the tcp's pose unchanged; None for none.
     Returns:
       [n] joint displacement.
     """
     jjt = jac @ jac.T + (damping**2) * jnp.eye(jac.shape[0], dtype=jac.dtype)
-    return jac.T @ jnp.linalg.solve(jjt, error)
+    if posture is None:
+        return jac.T @ jnp.linalg.solve(jjt, error)
+    return jac.T @ jnp.linalg.solve(jjt, error - jac @ posture) + posture

@@ -86,6 +86,10 @@ class EnvConfig:
       joint_scale: radians per unit of a joint-space action.
       action_mode: "cartesian" (CALVIN's 7-D cartesian_rel) or "joint" (7 joint deltas + gripper).
       ik_damping: damping of the least-squares IK.
+      posture_gain: each control step the IK also moves the arm this fraction of the way back to its
+        reset joints, in the null space of the tcp's pose (as CALVIN's PyBullet IK pulls towards rest
+        poses). Without it the 7-joint arm drifts through its redundant joint and, after some
+        fixtures (the lightbulb switch), folds into poses from which it cannot reach the next goal.
       max_lead: the target position stays within this distance (m) of the tcp, so that a blocked arm
         does not wind up an ever larger target (CALVIN accumulates the target without bound).
       workspace_lo, workspace_hi: box (world m) the target position is clipped to.
@@ -101,6 +105,7 @@ class EnvConfig:
     joint_scale: float = 0.05
     action_mode: str = "cartesian"
     ik_damping: float = 0.05
+    posture_gain: float = 0.0
     max_lead: float = 0.06
     workspace_lo: tuple[float, float, float] = (-0.5, -0.6, 0.26)
     workspace_hi: tuple[float, float, float] = (0.5, 0.25, 0.85)
@@ -575,7 +580,11 @@ class PlaytableEnv:
                 controller.rotation_error(controller.euler_to_mat(target_euler), rot),
             ]
         )
-        dq = controller.dls_step(jac, err, self.config.ik_damping)
+        q = d.qpos[self._arm_qadr]
+        posture = None
+        if self.config.posture_gain > 0:
+            posture = self.config.posture_gain * (jnp.asarray(INITIAL_JOINTS, jnp.float32) - q)
+        dq = controller.dls_step(jac, err, self.config.ik_damping, posture)
         limit = jnp.asarray(JOINT_SPEED, jnp.float32) * self.ctrl_dt
         return jnp.clip(dq, -limit, limit)
 

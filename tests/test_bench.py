@@ -144,3 +144,21 @@ def test_finetune_budget_runs_its_ahead_of_time_iteration(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(out.read_text())
     assert result["env_steps"] >= 2 and result["end_to_end_s"] > 0
+
+
+def test_expert_chains_reports_every_failure(tmp_path):
+    """bench/expert_chains.py at 2 chains x 3 steps a subtask: nothing can succeed that fast, so each
+    chain fails its first subtask, and each failure is reported with the state it failed in."""
+    import subprocess
+
+    out = tmp_path / "chains.json"
+    argv = ["--num-sequences", "2", "--max-steps", "3", "--out", str(out)]
+    done = subprocess.run([sys.executable, str(BENCH / "expert_chains.py"), *argv],
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert result["avg_len"] == 0.0
+    assert [r["index"] for r in result["failures"]] == [0, 0]
+    assert {r["prev"] for r in result["failures"]} == {"(reset)"}
+    assert sum(p["attempts"] for p in result["pairs"]) == 2 and sum(p["wins"] for p in result["pairs"]) == 0
+    assert all(len(r["tcp"]) == 3 and not r["diverged"] for r in result["failures"])

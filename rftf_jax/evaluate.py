@@ -171,6 +171,7 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
 
     @jax.jit
     def begin_with(params, key, scene_ids, codes, tasks, lengths, phrasings):
+        env.check_batch(scene_ids.shape[0])
         keys = key if key.ndim == 2 else jax.random.split(key, scene_ids.shape[0])
         fn = jax.vmap(start, in_axes=(None, 0, 0, 0, 0, 0, 0))
         return fn(params, keys, scene_ids, codes, tasks, lengths, phrasings)

@@ -297,6 +297,7 @@ def rollout(
     optionally prefix_task_ids (and prefix_phrasing_ids) [B, K] int32 (see `episode`).
     Pure; jit it with `horizon`, `start_steps`, `settle_steps` and `exec_noise` static (see
     `make_rollout`)."""
+    env.check_batch(scene_ids.shape[0])
     keys = jax.random.split(key, scene_ids.shape[0])
     if prefix_task_ids is None:
         fn = lambda k, s, i, t, p: episode(

@@ -335,3 +335,24 @@ def test_ik_posture_term_moves_only_in_the_null_space():
     assert float(jnp.abs(null @ posture)) > 1e-3  # so the comparison above is not of zeros
     jjt = jac @ jac.T + 1e-6 * jnp.eye(6)
     np.testing.assert_allclose(plain, jac.T @ jnp.linalg.solve(jjt, err), rtol=1e-5)
+
+
+def test_warp_batches_beyond_the_contact_buffer_are_refused():
+    """MJX Warp's contact buffer holds warp_max_envs envs' contacts; a larger batch is an error (it
+    would silently lose contacts), the JAX implementation has no such limit."""
+    from rftf_jax import rollout
+    from rftf_jax.envs import EnvConfig, warp_available
+
+    jax_env = make_env("D", impl="jax", config=EnvConfig(warp_max_envs=2))
+    jax_env.check_batch(3)
+    if not warp_available():
+        pytest.skip("MJX Warp not installed")
+    env = make_env("D", impl="warp", config=EnvConfig(warp_max_envs=2))
+    env.check_batch(2)
+    with pytest.raises(ValueError, match="warp_max_envs"):
+        env.check_batch(3)
+    ids = jnp.full(3, 3, jnp.int32)
+    with pytest.raises(ValueError, match="warp_max_envs = 2"):
+        rollout.rollout(
+            env, None, None, jax.random.PRNGKey(0), ids, jnp.zeros((3, 8), jnp.int32), ids, ids, 1
+        )

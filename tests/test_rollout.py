@@ -76,6 +76,9 @@ class _Wrapped:
     def reset(self, *args):
         return self.env.reset(*args)
 
+    def check_batch(self, n):
+        return self.env.check_batch(n)
+
 
 class _Kicked(_Wrapped):
     """The env with a block velocity no integrator survives injected at step 5 in scene D only."""

@@ -371,6 +371,17 @@ class PlaytableEnv:
     def mjx_model(self) -> mjx.Model:
         return self._mjx_model
 
+    def check_batch(self, n: int) -> None:
+        """ValueError if `n` envs stepped in one vmapped batch would overflow MJX Warp's contact buffer,
+        which is sized for the whole batch (`EnvConfig.warp_max_envs`) and otherwise drops contacts
+        silently (blocks fall through the table). No limit with the JAX implementation."""
+        if self.impl == "warp" and n > self.config.warp_max_envs:
+            raise ValueError(
+                f"{n} envs in one batch exceed EnvConfig.warp_max_envs = {self.config.warp_max_envs}: MJX "
+                f"Warp sizes its contact buffer for the whole batch; build the env with "
+                f"EnvConfig(warp_max_envs={n}) (or more)"
+            )
+
     @staticmethod
     def scene_id(scene: str) -> int:
         """Global index of a scene letter (A=0 .. D=3)."""

@@ -304,13 +304,16 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
     import jax.numpy as jnp
 
     from rftf_jax import data, demos, evaluate
-    from rftf_jax.envs import PlaytableEnv, make_env
+    from rftf_jax.envs import EnvConfig, PlaytableEnv, make_env
 
     t_start = time.perf_counter()
 
     # One env with all four scenes serves every step (demonstrations, evaluation, fine-tuning): the
-    # scene is data, so compiled functions are shared between ABC and D.
-    env = make_env("ABCD", impl=impl)
+    # scene is data, so compiled functions are shared between ABC and D. Evaluations run as one
+    # batch of n_eval chains; MJX Warp sizes its contact buffer for the largest batch of any step.
+    n_eval = max(preset.eval_sequences * len(preset.eval_seeds), preset.task_episodes * _num_startable())
+    largest = max(EnvConfig.warp_max_envs, preset.demo_batch, preset.ppo.num_envs, n_eval)
+    env = make_env("ABCD", impl=impl, config=EnvConfig(warp_max_envs=largest))
 
     # -- demonstrations ------------------------------------------------------------------------
     def demo_step(scenes: str, episodes: int, seed_offset: int):
@@ -350,7 +353,6 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
     # One compiled evaluator for everything: CALVIN chains, and single-task episodes as chains of
     # length 1 padded to the same batch.
     chain_eval = evaluate.make_chain_evaluator(env, policy_fn, preset.eval_max_steps)
-    n_eval = max(preset.eval_sequences * len(preset.eval_seeds), preset.task_episodes * _num_startable())
 
     def single_task(name: str, ckpt: Path, scenes: str, split: str, deps: tuple[str, ...]):
         def fn():

@@ -124,7 +124,8 @@ def make_train_iteration(
     n_steps = cfg.num_envs * cfg.horizon
     if n_steps % cfg.minibatches:
         raise ValueError("num_envs * horizon must be divisible by minibatches")
-    env.check_batch(parallel.check_batch(cfg.num_envs, mesh))
+    per_device = parallel.check_batch(cfg.num_envs, mesh)
+    env.check_batch(per_device)
     shard = lambda t: parallel.constrain(t, mesh)  # batch axis over the devices; identity without a mesh
 
     def iteration(state: FinetuneState, weights: jax.Array, dense: jax.Array):

@@ -45,8 +45,9 @@ def main(argv=None) -> int:
     from rftf_jax.tasks import symbolic
 
     jaxcache.enable()
-    # Warp sizes its contact buffer for the whole vmapped batch: room for every chain
-    cfg = EnvConfig(warp_max_envs=args.warp_max_envs or max(EnvConfig.warp_max_envs, args.num_sequences))
+    cfg = EnvConfig().for_batch(args.num_sequences)
+    if args.warp_max_envs:
+        cfg = dataclasses.replace(cfg, warp_max_envs=args.warp_max_envs)
     if args.posture_gain is not None:
         cfg = dataclasses.replace(cfg, posture_gain=args.posture_gain)
     env = make_env(args.scene, impl=args.impl, config=cfg)
@@ -54,18 +55,7 @@ def main(argv=None) -> int:
     run = evaluate.make_evaluator(env, *expert, max_steps=args.max_steps)
     every = evaluate.eval_setups(max(args.of, args.num_sequences), args.scene)
     setups = [x[: args.num_sequences] for x in every]
-    inner = dict(zip(run.__code__.co_freevars, run.__closure__, strict=True))["run"].cell_contents
-    found = dict(zip(inner.__code__.co_freevars, inner.__closure__, strict=True))
-    begin, chunk = found["begin"].cell_contents, found["chunk"].cell_contents  # the evaluator's programs
-    key = jax.random.PRNGKey(args.seed)
-    k0, key = jax.random.split(key)
-    cs = begin((), k0, *setups)
-    for _ in range(evaluate.CHAIN_LENGTH):
-        key, k = jax.random.split(key)
-        cs = chunk((), cs, k)
-        if bool(cs.done.all()):
-            break
-    cs = jax.tree.map(np.asarray, cs)
+    cs = jax.tree.map(np.asarray, run(jax.random.PRNGKey(args.seed), *setups, with_state=True))
     names = symbolic.TASK_NAMES
     pairs = collections.defaultdict(lambda: [0, 0])  # (prev, task) -> [attempts, wins]
     rows = []

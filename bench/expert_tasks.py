@@ -60,9 +60,7 @@ def main(argv=None) -> int:
     ]
     setups = [jnp.concatenate(x) for x in zip(*parts, strict=True)]
     scene_ids, codes, tasks, lengths, phrasings = evaluate.single_task_chains(*setups)
-    # Warp sizes its contact buffer for the whole vmapped batch (EnvConfig.warp_max_envs)
-    n = int(scene_ids.shape[0])
-    cfg = EnvConfig(contact_caps=not args.no_caps, warp_max_envs=max(EnvConfig.warp_max_envs, n))
+    cfg = EnvConfig(contact_caps=not args.no_caps).for_batch(scene_ids.shape[0])
     env = make_env(args.scenes, impl=args.impl, config=cfg)
     run = evaluate.make_evaluator(env, *experts.as_policy(), max_steps=args.max_steps)
     t0 = time.perf_counter()

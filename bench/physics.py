@@ -52,9 +52,7 @@ def initial_states(env, batch: int, seed: int):
 
 
 def bench_mjx(impl: str, batch: int, steps: int, reps: int, seed: int, caps: bool = True) -> dict:
-    # Warp sizes its contact buffer for the whole vmapped batch (EnvConfig.warp_max_envs)
-    cfg = EnvConfig(contact_caps=caps, warp_max_envs=max(EnvConfig.warp_max_envs, batch))
-    env = make_env("ABCD", impl=impl, config=cfg)
+    env = make_env("ABCD", impl=impl, config=EnvConfig(contact_caps=caps).for_batch(batch))
     ids, data = initial_states(env, batch, seed)
     run = mjx_rollout_fn(env, steps)
     t0 = time.perf_counter()

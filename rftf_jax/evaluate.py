@@ -113,9 +113,9 @@ def make_evaluator(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, max_step
 
     def run_chains(
         key, scene_ids, codes, tasks, progress: bool = False, lengths=None, phrasings=None,
-        with_diverged: bool = False,
+        with_diverged: bool = False, with_state: bool = False,
     ):  # fmt: skip
-        return run((), key, scene_ids, codes, tasks, progress, lengths, phrasings, with_diverged)
+        return run((), key, scene_ids, codes, tasks, progress, lengths, phrasings, with_diverged, with_state)
 
     return run_chains
 
@@ -192,13 +192,15 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
 
     def run(
         params, key, scene_ids, codes, tasks, progress: bool = False, lengths=None, phrasings=None,
-        with_diverged: bool = False,
+        with_diverged: bool = False, with_state: bool = False,
     ):  # fmt: skip
         """key: one PRNG key, or [N, 2] keys, one per chain, for its reset and phrasings (several
         seeds' replicas in one batch). lengths [N] (default 5) and phrasings [N, 5] (default: sampled
         evaluation phrasings; -1 entries are sampled too) let single-task evaluation and padding share
         the compilation. with_diverged: return (completed, diverged [N] bool), the chains whose
-        physics went non-finite (they stop there, as at a failure; `EnvState.diverged`)."""
+        physics went non-finite (they stop there, as at a failure; `EnvState.diverged`).
+        with_state: return the final ChainState [N] instead (a chain that failed is frozen in the
+        state it failed in, its policy carry included)."""
         key = jnp.asarray(key)
         if key.ndim == 2:  # `begin_with` takes per-chain keys as they are
             k0, key = key, jax.random.fold_in(key[0], 1)
@@ -236,6 +238,8 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
                 break
         if progress:
             print()
+        if with_state:
+            return cs
         return (cs.index, cs.env.diverged) if with_diverged else cs.index
 
     return run

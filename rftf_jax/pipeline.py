@@ -312,8 +312,8 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
     # scene is data, so compiled functions are shared between ABC and D. Evaluations run as one
     # batch of n_eval chains; MJX Warp sizes its contact buffer for the largest batch of any step.
     n_eval = max(preset.eval_sequences * len(preset.eval_seeds), preset.task_episodes * _num_startable())
-    largest = max(EnvConfig.warp_max_envs, preset.demo_batch, preset.ppo.num_envs, n_eval)
-    env = make_env("ABCD", impl=impl, config=EnvConfig(warp_max_envs=largest))
+    largest = max(preset.demo_batch, preset.ppo.num_envs, n_eval)
+    env = make_env("ABCD", impl=impl, config=EnvConfig().for_batch(largest))
 
     # -- demonstrations ------------------------------------------------------------------------
     def demo_step(scenes: str, episodes: int, seed_offset: int):

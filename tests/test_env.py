@@ -345,6 +345,8 @@ def test_warp_batches_beyond_the_contact_buffer_are_refused():
 
     jax_env = make_env("D", impl="jax", config=EnvConfig(warp_max_envs=2))
     jax_env.check_batch(3)
+    assert EnvConfig(warp_max_envs=2).for_batch(3).warp_max_envs == 3
+    assert EnvConfig(warp_max_envs=2).for_batch(1).warp_max_envs == 2  # never shrinks
     if not warp_available():
         pytest.skip("MJX Warp not installed")
     env = make_env("D", impl="warp", config=EnvConfig(warp_max_envs=2))

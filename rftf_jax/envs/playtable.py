@@ -112,6 +112,11 @@ class EnvConfig:
     contact_caps: bool = True
     warp_max_envs: int = 64
 
+    def for_batch(self, n: int) -> EnvConfig:
+        """This config with room for `n` envs in one vmapped Warp batch (MJX Warp sizes its contact
+        buffer for the whole batch; `PlaytableEnv.check_batch`); never smaller than it is."""
+        return dataclasses.replace(self, warp_max_envs=max(self.warp_max_envs, int(n)))
+
 
 @struct.dataclass
 class SceneInfo:
@@ -591,9 +596,9 @@ class PlaytableEnv:
                 controller.rotation_error(controller.euler_to_mat(target_euler), rot),
             ]
         )
-        q = d.qpos[self._arm_qadr]
         posture = None
         if self.config.posture_gain > 0:
+            q = d.qpos[self._arm_qadr]
             posture = self.config.posture_gain * (jnp.asarray(INITIAL_JOINTS, jnp.float32) - q)
         dq = controller.dls_step(jac, err, self.config.ik_damping, posture)
         limit = jnp.asarray(JOINT_SPEED, jnp.float32) * self.ctrl_dt

@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     from rftf_jax import evaluate
     from rftf_jax.envs import make_env
 
-    env = make_env(args.env, impl=args.impl)
+    env = make_env(args.env, impl=args.impl, batch=args.num_sequences)
     run = evaluate.make_evaluator(env, init, act, max_steps=args.max_steps)
     setups = evaluate.eval_setups(args.num_sequences, args.env)
     keys = [f"L{k}" for k in range(1, 6)] + ["avg_len"]

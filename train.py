@@ -214,7 +214,7 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(pipeline.get_preset(args.preset, args.seed).ppo, dense=args.reward == "dense")
     iterations = max(1, -(-args.episodes // cfg.num_envs))
     out = args.out or f"runs/ppo/{args.env}-{args.reward}"
-    env = make_env(scenes, impl=args.impl)
+    env = make_env(scenes, impl=args.impl, batch=cfg.num_envs)
     ids = [PlaytableEnv.scene_id(s) for s in scenes]
     try:
         finetune.train_ppo(

@@ -84,7 +84,7 @@ def main(argv=None) -> int:
 
     import_s = time.perf_counter() - T_START
     t0 = time.perf_counter()
-    env = make_env(args.scene, impl=args.impl)
+    env = make_env(args.scene, impl=args.impl, batch=args.num_sequences)
     if args.policy == "expert":
         from rftf_jax import experts
 

@@ -51,7 +51,7 @@ def main(argv=None) -> int:
 
     import_s = time.perf_counter() - T_START
     t0 = time.perf_counter()
-    env = make_env(args.scenes, impl=args.impl)
+    env = make_env(args.scenes, impl=args.impl, batch=args.num_envs)
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(args.seed), 3)
     if args.checkpoint:
         from rftf_jax import bc

@@ -80,12 +80,14 @@ class Ctx:
     seed: int
 
 
-def make_ctx(scenes: str = "ABCD", impl: str | None = None, tiny: bool = False, checkpoint=None, seed=0):
+def make_ctx(
+    scenes: str = "ABCD", impl: str | None = None, tiny: bool = False, checkpoint=None, seed=0, batch=None
+):
     from rftf_jax import models
     from rftf_jax.envs import PlaytableEnv, make_env
     from rftf_jax.tasks import instructions, symbolic
 
-    env = make_env(scenes, impl=impl)
+    env = make_env(scenes, impl=impl, batch=batch)
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     if checkpoint:
         from rftf_jax import bc
@@ -459,7 +461,7 @@ def main(argv=None) -> int:
             )
             result = merge(jobs, statuses, args.parallel_compile)
     else:
-        ctx = make_ctx(args.scenes, args.impl, args.tiny, args.checkpoint, args.seed)
+        ctx = make_ctx(args.scenes, args.impl, args.tiny, args.checkpoint, args.seed, batch=max(sizes))
         opts = vars(args)
         result = {
             "benchmark": "pipeline",

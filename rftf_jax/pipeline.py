@@ -304,7 +304,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
     import jax.numpy as jnp
 
     from rftf_jax import data, demos, evaluate
-    from rftf_jax.envs import EnvConfig, PlaytableEnv, make_env
+    from rftf_jax.envs import PlaytableEnv, make_env
 
     t_start = time.perf_counter()
 
@@ -313,7 +313,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
     # batch of n_eval chains; MJX Warp sizes its contact buffer for the largest batch of any step.
     n_eval = max(preset.eval_sequences * len(preset.eval_seeds), preset.task_episodes * _num_startable())
     largest = max(preset.demo_batch, preset.ppo.num_envs, n_eval)
-    env = make_env("ABCD", impl=impl, config=EnvConfig().for_batch(largest))
+    env = make_env("ABCD", impl=impl, batch=largest)
 
     # -- demonstrations ------------------------------------------------------------------------
     def demo_step(scenes: str, episodes: int, seed_offset: int):

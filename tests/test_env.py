@@ -358,3 +358,5 @@ def test_warp_batches_beyond_the_contact_buffer_are_refused():
         rollout.rollout(
             env, None, None, jax.random.PRNGKey(0), ids, jnp.zeros((3, 8), jnp.int32), ids, ids, 1
         )
+    # make_env(batch=n) is how the CLIs size the buffer for the batch they will step
+    make_env("D", impl="warp", config=EnvConfig(warp_max_envs=2), batch=3).check_batch(3)

@@ -40,9 +40,18 @@ def default_impl() -> str:
     return "jax"
 
 
-def make_env(scenes: str = "ABCD", impl: str | None = None, config: EnvConfig | None = None) -> PlaytableEnv:
+def make_env(
+    scenes: str = "ABCD",
+    impl: str | None = None,
+    config: EnvConfig | None = None,
+    batch: int | None = None,
+) -> PlaytableEnv:
     """Builds the playtable for a subset of "ABCD" with MJX implementation `impl` ("jax" or "warp";
-    None picks `default_impl()`)."""
+    None picks `default_impl()`). `batch`: the most envs it will step in one vmapped call, which
+    sizes Warp's shared contact buffer (`EnvConfig.for_batch`); None keeps `config`'s."""
+    config = config or EnvConfig()
+    if batch is not None:
+        config = config.for_batch(batch)
     return PlaytableEnv(scenes, impl or default_impl(), config)
 
 

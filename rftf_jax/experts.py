@@ -106,6 +106,9 @@ DRAWER_APPROACH_DY = -0.012  # keeps the +y pad clear of the table's front edge 
 YAW_TOL = 0.03
 HOLD_OFF_MAX = 0.06  # a larger tcp-block offset means the block is not really in the hand
 BIG = 10_000
+LEAVE_STEPS = 25  # at most this many steps to let go of a fixture a chain's last subtask left in the hand
+LEAVE_MIN = 6  # ... and at least these (the pads open)
+SWITCH_LEAVE_DY = -0.06  # off the switch handle towards the robot (up or down, the pads stay on it)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -360,6 +363,10 @@ class ExpertState:
       goal_noise: [3] per-episode offset added to the approach goals.
       hold_off: [3] tcp minus block position when the block was last measured in the hand (its
         start offset if held at init, else 0): SHIFTED waypoints add it to their tcp goal.
+      leave: [3] where the tcp backs off to, open, before the program starts, when the episode began
+        with the pads closed on no block: in a chain the next subtask begins the moment the last
+        one's rule fires, with the pads still on a handle or button.
+      leave_steps: [] int32 steps of that left (0: none, or done).
     """
 
     program: jax.Array
@@ -371,6 +378,8 @@ class ExpertState:
     extra_wait: jax.Array
     goal_noise: jax.Array
     hold_off: jax.Array
+    leave: jax.Array
+    leave_steps: jax.Array
 
 
 def _only_robot(c):
@@ -505,6 +514,12 @@ def expert_init(
     k_wait, k_goal = jax.random.split(key)
     extra_wait = jax.random.randint(k_wait, (N_WAYPOINTS,), 0, config.timing_jitter + 1)
     goal_noise = config.goal_jitter * jax.random.normal(k_goal, (3,)) * jnp.array([1.0, 1.0, 0.0])
+    # Pads closed on nothing held: a handle, the button or a pushed block (a chain's previous subtask).
+    # Off the switch towards the robot (up or down, the open pads would still hook it), else up.
+    on_fixture = (env_state.last_gripper < 0) & ~any_held
+    near_switch = jnp.linalg.norm(tcp0[:2] - lay[3, :2]) < 0.08
+    back = jnp.where(near_switch, jnp.array([0.0, SWITCH_LEAVE_DY, 0.0]), jnp.array([0.0, 0.0, HOVER]))
+    leave = tcp0 + back
     uses_lift = program == PROGRAM_NAMES.index("place")
     phase0 = jnp.where(uses_lift & held[block] & (kind != K_UNSTACK), CARRY_PHASE, 0)
     return ExpertState(
@@ -517,6 +532,8 @@ def expert_init(
         extra_wait=extra_wait,
         goal_noise=goal_noise,
         hold_off=jnp.where(held[block], tcp0 - b_pos, 0.0),
+        leave=leave,
+        leave_steps=jnp.where(on_fixture, LEAVE_STEPS, 0).astype(jnp.int32),
     )
 
 
@@ -542,11 +559,13 @@ def expert_act(
     held = _only_robot(info.contacts)[es.block] & (jnp.linalg.norm(off_live) < HOLD_OFF_MAX)
     hold_off = jnp.where((steer_t[prog, w] == MEASURE) & held, off_live, es.hold_off)
     shift = jnp.where(steer_t[prog, w] == SHIFTED, hold_off, 0.0)
-    goal = refs[ref_t[prog, w]] + off_t[prog, w] + noise + shift
-    yaw = es.yaws[yaw_t[prog, w]]
-    grip = grip_t[prog, w]
+    leaving = es.leave_steps > 0
+    goal = jnp.where(leaving, es.leave, refs[ref_t[prog, w]] + off_t[prog, w] + noise + shift)
+    yaw = jnp.where(leaving, es.yaws[YAW0], es.yaws[yaw_t[prog, w]])
+    grip = jnp.where(leaving, OPEN, grip_t[prog, w])
     action = servo_action(env_state, goal, yaw, grip, config.env_config, gain=config.servo_gain)
-    speed = jnp.minimum(speed_t[prog, w], SPEED_RAMP * (es.t_phase + 1).astype(jnp.float32))
+    t_ramp = jnp.where(leaving, LEAVE_STEPS - es.leave_steps, es.t_phase) + 1
+    speed = jnp.minimum(jnp.where(leaving, 0.5, speed_t[prog, w]), SPEED_RAMP * t_ramp.astype(jnp.float32))
     action = action.at[:3].set(jnp.clip(action[:3], -speed, speed))
     if config.action_noise > 0:
         eps = config.action_noise * jax.random.normal(key, (6,))
@@ -556,10 +575,16 @@ def expert_act(
     yaw_err = jnp.abs(wrap_angle(yaw - env_state.target_euler[2]))
     t = es.t_phase + 1
     reached = (dist < tol_t[prog, w]) & (yaw_err < YAW_TOL) & (t >= min_t[prog, w] + es.extra_wait[w])
-    advance = reached | (t >= max_t[prog, w])
+    advance = (reached | (t >= max_t[prog, w])) & ~leaving
     last = jnp.asarray(_N_STEPS)[prog] - 1
     phase = jnp.minimum(w + advance.astype(jnp.int32), last)
-    new = es.replace(phase=phase, t_phase=jnp.where(advance, 0, t), hold_off=hold_off)
+    left = (dist < 0.01) & (LEAVE_STEPS - es.leave_steps + 1 >= LEAVE_MIN)
+    new = es.replace(
+        phase=phase,
+        t_phase=jnp.where(advance | leaving, 0, t),
+        hold_off=hold_off,
+        leave_steps=jnp.where(leaving & ~left, es.leave_steps - 1, 0),
+    )
     return action, new
 
 

@@ -171,3 +171,48 @@ def test_place_goals_lie_on_their_surfaces(fns):
         assert (dx > 0) == bool(state.info.slider[i] > experts.SLIDER_MIDDLE), (i, dx)
     handle = np.asarray(state.obs.layout[2, :3])  # drawer handle
     assert abs(goal[2, 0] - handle[0]) < 0.05 and goal[2, 1] > handle[1] and goal[2, 2] < 0.46
+
+
+def test_chained_start_lets_go_of_the_switch(fns):
+    """In a chain the next subtask begins the moment the last one's rule fires, here with the pads
+    closed on the lightbulb switch's handle. The next expert first lets go and backs off (without it
+    these ended with the arm stuck on the handle, or folded under the table); then its task succeeds."""
+    reset, step, init, act, rules, _ = fns
+    chains = [
+        ("turn_on_lightbulb", "move_slider_left"),
+        ("turn_on_lightbulb", "push_red_block_right"),
+        ("turn_off_lightbulb", "rotate_blue_block_left"),
+        ("turn_off_lightbulb", "open_drawer"),
+    ]
+    b = len(chains)
+    first, second = (
+        jnp.asarray([symbolic.TASK_NAMES.index(c[i]) for c in chains], jnp.int32) for i in (0, 1)
+    )
+    keys = jax.random.split(jax.random.PRNGKey(3), b)
+    codes = jnp.asarray(np.stack([init_codes(c[0]) for c in chains]))
+    state = reset(keys, jnp.full(b, SCENE_D, jnp.int32), codes)
+    rest = jnp.zeros((b, 7)).at[:, 6].set(1.0)
+    for _ in range(3):
+        state = step(state, rest)
+    es, start = init(keys, first, state), state.info
+    second_started = np.zeros(b, bool)
+    left = np.zeros(b, bool)
+    ok = np.zeros(b, bool)
+    for _ in range(330):
+        tid = jnp.where(jnp.asarray(second_started), second, first)
+        action, es = act(keys, tid, state, es)
+        state = step(state, action)
+        fired = np.asarray(rules(start, state.info))[np.arange(b), np.asarray(tid)]
+        ok |= fired & second_started
+        new = fired & ~second_started
+        if new.any():  # as the chain evaluator does: the next expert starts from this very state
+            m = jnp.asarray(new)
+            es = jax.tree.map(functools.partial(_take_where, m), es, init(keys, second, state))
+            start = jax.tree.map(functools.partial(_take_where, m), start, state.info)
+            left |= new & (np.asarray(es.leave_steps) > 0)
+            second_started |= new
+        if ok.all():
+            break
+    assert second_started.all(), chains
+    assert left.all(), left  # the pads were on the handle when the next subtask began
+    assert ok.all(), dict(zip([c[1] for c in chains], ok.tolist(), strict=True))

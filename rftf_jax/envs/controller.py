@@ -102,3 +102,33 @@ def dls_step(jac: jax.Array, error: jax.Array, damping: float, posture: jax.Arra
     if posture is None:
         return jac.T @ jnp.linalg.solve(jjt, error)
     return jac.T @ jnp.linalg.solve(jjt, error - jac @ posture) + posture
+
+
+def dls_step_within_limits(
+    jac: jax.Array,
+    error: jax.Array,
+    q: jax.Array,
+    lo: jax.Array,
+    hi: jax.Array,
+    damping: float,
+    posture: jax.Array | None = None,
+    passes: int = 2,
+) -> jax.Array:
+    """`dls_step` that respects joint limits by clamping: a joint the step would carry past its limit
+    is held where it is (its Jacobian column and posture entry zeroed) and the task is solved again with the
+    others, `passes` times. Clipping the plain step instead moves the other joints as if the held one
+    had moved too: at the elbow's limit (the arm stretched out) that drove the tcp down through the
+    table while the task asked for up.
+
+    Args:
+      jac: [6, n]; error: [6]; damping, posture: as in `dls_step`.
+      q, lo, hi: [n] joint positions and their limits.
+    Returns:
+      [n] joint displacement with lo <= q + dq <= hi.
+    """
+    free = jnp.ones(q.shape, bool)
+    for _ in range(passes + 1):  # static: a few 6x6 solves
+        dq = dls_step(jac * free, error, damping, None if posture is None else posture * free) * free
+        over = ((q + dq > hi) & (dq > 0)) | ((q + dq < lo) & (dq < 0))
+        free = free & ~over
+    return jnp.clip(q + dq, lo, hi) - q

@@ -596,11 +596,13 @@ class PlaytableEnv:
                 controller.rotation_error(controller.euler_to_mat(target_euler), rot),
             ]
         )
+        q = d.qpos[self._arm_qadr]
         posture = None
         if self.config.posture_gain > 0:
-            q = d.qpos[self._arm_qadr]
             posture = self.config.posture_gain * (jnp.asarray(INITIAL_JOINTS, jnp.float32) - q)
-        dq = controller.dls_step(jac, err, self.config.ik_damping, posture)
+        dq = controller.dls_step_within_limits(
+            jac, err, q, self._joint_lo, self._joint_hi, self.config.ik_damping, posture
+        )
         limit = jnp.asarray(JOINT_SPEED, jnp.float32) * self.ctrl_dt
         return jnp.clip(dq, -limit, limit)
 

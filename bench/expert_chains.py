@@ -30,6 +30,7 @@ def main(argv=None) -> int:
         help="take the first N of CALVIN's chains for this many "
         "(its chains for other counts are not a prefix of the 1000)",
     )
+    p.add_argument("--ik-limit-passes", type=int, default=None, help="EnvConfig.ik_limit_passes (0: clip)")
     p.add_argument("--posture-gain", type=float, default=None, help="EnvConfig.posture_gain")
     p.add_argument("--warp-max-envs", type=int, default=None, help="EnvConfig.warp_max_envs (default: batch)")
     p.add_argument("--seed", type=int, default=0)
@@ -48,6 +49,8 @@ def main(argv=None) -> int:
     cfg = EnvConfig().for_batch(args.num_sequences)
     if args.warp_max_envs:
         cfg = dataclasses.replace(cfg, warp_max_envs=args.warp_max_envs)
+    if args.ik_limit_passes is not None:
+        cfg = dataclasses.replace(cfg, ik_limit_passes=args.ik_limit_passes)
     if args.posture_gain is not None:
         cfg = dataclasses.replace(cfg, posture_gain=args.posture_gain)
     env = make_env(args.scene, impl=args.impl, config=cfg)

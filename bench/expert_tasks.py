@@ -15,6 +15,7 @@ Writes JSON (per scene and task: successes, episodes, rate) and prints a markdow
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -28,6 +29,7 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, default=360)
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--tasks", nargs="+", default=None, help="task names (default: every startable one)")
+    p.add_argument("--ik-limit-passes", type=int, default=None, help="EnvConfig.ik_limit_passes (0: clip)")
     p.add_argument("--no-caps", action="store_true", help="JAX implementation without the XML's contact caps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
@@ -61,6 +63,8 @@ def main(argv=None) -> int:
     setups = [jnp.concatenate(x) for x in zip(*parts, strict=True)]
     scene_ids, codes, tasks, lengths, phrasings = evaluate.single_task_chains(*setups)
     cfg = EnvConfig(contact_caps=not args.no_caps).for_batch(scene_ids.shape[0])
+    if args.ik_limit_passes is not None:
+        cfg = dataclasses.replace(cfg, ik_limit_passes=args.ik_limit_passes)
     env = make_env(args.scenes, impl=args.impl, config=cfg)
     run = evaluate.make_evaluator(env, *experts.as_policy(), max_steps=args.max_steps)
     t0 = time.perf_counter()

@@ -43,8 +43,10 @@ Choices and differences from CALVIN's demonstrations:
 - push_{color}_block_{left,right} default to a *drag* (`ExpertConfig.push_style="drag"`): grasp the
   block, slide it 15 cm along x on the table, let go. The closed-finger side push ("side") needs the
   tcp beside the block, beyond the arm's reach for blocks at x > 0.3 in scenes C/D.
-- push_into_drawer pushes the block from behind with open fingers held across the push direction
-  (a two-point pusher 8 cm wide) towards y = -0.31 over the open drawer, x kept in the drawer's width.
+- push_into_drawer drags too: the block is grasped, slid over the table's front edge to y = -0.31
+  above the open drawer (x kept in the drawer's width) and let go. With "side", closed pads push it
+  from behind with the finger axis across the push (`push_into`); the block tends to slide off
+  their narrow face sideways (docs/experts.md).
 - place_in_slider puts the block on the shelf side the door leaves free (`ExpertConfig.slider_side
   = "free"`: right when the slider is left, left when it is right). CALVIN's symbolic effect names the
   other side (slider=right -> block slider_right); "symbolic" follows that instead. Our door does not
@@ -500,14 +502,17 @@ def expert_init(
         goal_a = jnp.where(is_push, push_start, place_goal)
         goal_b = jnp.where(is_push, push_end, carry)
         program = jnp.where(is_push, PROGRAM_NAMES.index("push_side"), program)
+        goal_a = jnp.where(is_into, into_start, goal_a)
+        goal_b = jnp.where(is_into, into_end, goal_b)
     elif config.push_style == "drag":
         drag_end = b_pos + jnp.stack([sign * PUSH_TRAVEL, 0.0, 0.0])
         goal_a = jnp.where(is_push, drag_end, place_goal)
         goal_b = carry
+        # into the drawer the same way: slid over the table's front edge, let go above the drawer
+        goal_a = jnp.where(is_into, jnp.concatenate([into_target, b_pos[2:]]), goal_a)
+        program = jnp.where(is_into, PROGRAM_NAMES.index("push_drag"), program)
     else:
         raise ValueError(f"push_style must be 'drag' or 'side', got {config.push_style!r}")
-    goal_a = jnp.where(is_into, into_start, goal_a)
-    goal_b = jnp.where(is_into, into_end, goal_b)
 
     refs = jnp.stack([tcp0, b_pos, b_pos, goal_a, goal_b, handle0])
     yaws = jnp.stack([yaw0, yaw_grasp, yaw_place, yaw_fixture])

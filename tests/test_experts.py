@@ -137,8 +137,15 @@ def test_fixture_tasks_and_lift(fns):
 
 
 def test_block_tasks(fns):
-    """Rotate right and left, a lift from the shelf and closing the drawer, one per env."""
-    tasks = ["rotate_red_block_right", "rotate_pink_block_left", "lift_pink_block_slider", "close_drawer"]
+    """Rotate right and left, a lift from the shelf, closing the drawer and dragging a block into it,
+    one per env."""
+    tasks = [
+        "rotate_red_block_right",
+        "rotate_pink_block_left",
+        "lift_pink_block_slider",
+        "close_drawer",
+        "push_into_drawer",
+    ]
     ok, _ = run_batch(fns, tasks, seed=0, n_steps=220)
     assert ok.all(), dict(zip(tasks, ok.tolist(), strict=True))
 

@@ -90,6 +90,9 @@ class EnvConfig:
         reset joints, in the null space of the tcp's pose (as CALVIN's PyBullet IK pulls towards rest
         poses). Without it the 7-joint arm drifts through its redundant joint and, after some
         fixtures (the lightbulb switch), folds into poses from which it cannot reach the next goal.
+      ik_limit_passes: how many times the IK solves again without the joints its step would carry
+        past a limit (`controller.dls_step_within_limits`); 0 clips the plain step (the arm then
+        folded under the table at the elbow's limit, docs/experts.md).
       max_lead: the target position stays within this distance (m) of the tcp, so that a blocked arm
         does not wind up an ever larger target (CALVIN accumulates the target without bound).
       workspace_lo, workspace_hi: box (world m) the target position is clipped to.
@@ -106,6 +109,7 @@ class EnvConfig:
     action_mode: str = "cartesian"
     ik_damping: float = 0.05
     posture_gain: float = 0.0
+    ik_limit_passes: int = 2
     max_lead: float = 0.06
     workspace_lo: tuple[float, float, float] = (-0.5, -0.6, 0.26)
     workspace_hi: tuple[float, float, float] = (0.5, 0.25, 0.85)
@@ -601,7 +605,14 @@ class PlaytableEnv:
         if self.config.posture_gain > 0:
             posture = self.config.posture_gain * (jnp.asarray(INITIAL_JOINTS, jnp.float32) - q)
         dq = controller.dls_step_within_limits(
-            jac, err, q, self._joint_lo, self._joint_hi, self.config.ik_damping, posture
+            jac,
+            err,
+            q,
+            self._joint_lo,
+            self._joint_hi,
+            self.config.ik_damping,
+            posture,
+            passes=self.config.ik_limit_passes,
         )
         limit = jnp.asarray(JOINT_SPEED, jnp.float32) * self.ctrl_dt
         return jnp.clip(dq, -limit, limit)

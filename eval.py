@@ -10,7 +10,6 @@ policy checkpoint (behaviour cloning's or fine-tuning's).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -63,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    from rftf_jax import evaluate
+    from rftf_jax import checkpoint, evaluate
     from rftf_jax.envs import make_env
 
     env = make_env(args.env, impl=args.impl, batch=args.num_sequences)
@@ -81,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         per_seed[str(seed)] = res
         print(f"seed {seed}: " + "  ".join(f"{k} {res[k]:.3f}" for k in keys) + f"  ({res['wall_s']} s)")
         if args.out:  # after every seed, so that a run cut short keeps the seeds it finished
-            _write_json(args.out, _result(args, env, per_seed, keys))
+            checkpoint.write_json(args.out, _result(args, env, per_seed, keys))
     result = _result(args, env, per_seed, keys)
     mean, std = result["mean"], result["std"]
     print("| seed | " + " | ".join(keys) + " | wall (s) |")
@@ -108,13 +107,6 @@ def _result(args, env, per_seed: dict, keys: list[str]) -> dict:
         "mean": {k: float(np.mean([r[k] for r in per_seed.values()])) for k in keys},
         "std": {k: float(np.std([r[k] for r in per_seed.values()])) for k in keys},
     }
-
-
-def _write_json(path: str, obj: dict) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

@@ -378,12 +378,9 @@ def summarize_trace(log_dir: str, top: int = 25) -> dict | None:
 
 
 def write_json(path: str | os.PathLike, obj: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, default=str)
-    os.replace(tmp, path)
+    from rftf_jax import checkpoint
+
+    checkpoint.write_json(path, obj)
 
 
 def since(t0: float) -> float:

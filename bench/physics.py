@@ -150,10 +150,7 @@ def main() -> None:
     for r in rows:
         print(f"| {r['what']} | {r['batch']} | {r['steps_per_s']:,} | {r['best_s']} |")
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(result, f, indent=2)
-        os.replace(tmp, args.out)
+        benchlib.write_json(args.out, result)
 
 
 if __name__ == "__main__":

@@ -105,6 +105,15 @@ def _write_json_atomic(path: Path, data: dict) -> None:
     _write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
+def write_json(path: str | os.PathLike, obj) -> None:
+    """Writes `obj` as JSON to `path` atomically (a temp file beside it, fsync, rename), creating
+    the parent folders: a reader never sees half a file, and a run cut short keeps the last one.
+    Values JSON does not know are written as `str(value)`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _write_text_atomic(path, json.dumps(obj, indent=2, default=str) + "\n")
+
+
 def append_log(path: str | os.PathLike, row: dict) -> None:
     """Appends one JSON row to a run's log (`<run>.metrics.jsonl` and the like)."""
     with open(path, "a", encoding="utf-8") as f:

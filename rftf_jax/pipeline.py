@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from rftf_jax import bc, experts, finetune, models, value_train
+from rftf_jax import bc, checkpoint, experts, finetune, models, value_train
 
 EVAL_SCENE = "D"
 TRAIN_SCENES = "ABC"
@@ -180,13 +180,7 @@ def _digest(obj: Any) -> str:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(_jsonable(obj), f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    checkpoint.write_json(path, _jsonable(obj))
 
 
 class Runner:

@@ -6,8 +6,6 @@ physics, the IK and the LED logic working in each scene.
 
 from __future__ import annotations
 
-import json
-import os
 import time
 
 import jax
@@ -97,7 +95,6 @@ def print_summary(summary: dict) -> None:
 
 
 def write_json(summary: dict, path: str) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(tmp, path)
+    from rftf_jax import checkpoint
+
+    checkpoint.write_json(path, summary)

@@ -88,8 +88,8 @@ class EnvConfig:
       ik_damping: damping of the least-squares IK.
       posture_gain: each control step the IK also moves the arm this fraction of the way back to its
         reset joints, in the null space of the tcp's pose (as CALVIN's PyBullet IK pulls towards rest
-        poses). Without it the 7-joint arm drifts through its redundant joint and, after some
-        fixtures (the lightbulb switch), folds into poses from which it cannot reach the next goal.
+        poses). Off by default: the expert's programs were tuned without it, and the folding after
+        the lightbulb switch it was tried against came from clipping at joint limits (below).
       ik_limit_passes: how many times the IK solves again without the joints its step would carry
         past a limit (`controller.dls_step_within_limits`); 0 clips the plain step (the arm then
         folded under the table at the elbow's limit, docs/experts.md).

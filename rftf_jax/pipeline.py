@@ -78,7 +78,7 @@ class Preset:
 # recorded actions gave BC 50% closed-loop success against 33% clean; on 3 block tasks, with
 # tcp-relative inputs, executing the noise and recording the clean action (DART) did as well as
 # recording it (14.6% / 12.5% at 120 steps), with clean labels; so DART, with the goals jittered.
-DEMO_NOISE = experts.ExpertConfig(goal_jitter=0.01)
+DEMO_EXPERT = experts.ExpertConfig(goal_jitter=0.01)  # the demonstrating expert: jittered goals
 DEMO_EXEC_NOISE = 0.15
 
 
@@ -93,7 +93,7 @@ def _tiny() -> Preset:
         demo_horizon=120,
         demo_chains=False,
         demo_single_program=False,
-        demo_expert=DEMO_NOISE,
+        demo_expert=DEMO_EXPERT,
         demo_exec_noise=DEMO_EXEC_NOISE,
         bc=bc.BCConfig(batch=64, lr=1e-3, steps=1000, save_every=500, model=m),
         bc_budgets=(),
@@ -121,7 +121,7 @@ def _paper() -> Preset:
         demo_horizon=360,
         demo_chains=True,
         demo_single_program=True,  # H200: 2 programs compiled in ~230 s of the 265 s of demos-ABC
-        demo_expert=DEMO_NOISE,
+        demo_expert=DEMO_EXPERT,
         demo_exec_noise=DEMO_EXEC_NOISE,
         # lr 1e-3 and 3x the steps of the first GPU run (4000 at 3e-4 left the policy under 1%); the
         # mean-regression loss is BCConfig's default (bc.py). H200: 70-115 s a run, compile included.

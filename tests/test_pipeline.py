@@ -110,7 +110,7 @@ def micro_preset() -> pipeline.Preset:
         demo_horizon=150,
         demo_chains=False,
         demo_single_program=False,
-        demo_expert=pipeline.DEMO_NOISE,
+        demo_expert=pipeline.DEMO_EXPERT,
         bc=bc.BCConfig(batch=8, steps=3, save_every=3, model=m),
         bc_budgets=(1,),
         value=value_train.ValueTrainConfig(windows=2, window=3, epochs=1, steps_per_epoch=2, model=m),

@@ -62,10 +62,10 @@ def main(argv=None) -> int:
     ]
     setups = [jnp.concatenate(x) for x in zip(*parts, strict=True)]
     scene_ids, codes, tasks, lengths, phrasings = evaluate.single_task_chains(*setups)
-    cfg = EnvConfig(contact_caps=not args.no_caps).for_batch(scene_ids.shape[0])
+    cfg = EnvConfig(contact_caps=not args.no_caps)
     if args.ik_limit_passes is not None:
         cfg = dataclasses.replace(cfg, ik_limit_passes=args.ik_limit_passes)
-    env = make_env(args.scenes, impl=args.impl, config=cfg)
+    env = make_env(args.scenes, impl=args.impl, config=cfg, batch=scene_ids.shape[0])
     run = evaluate.make_evaluator(env, *experts.as_policy(), max_steps=args.max_steps)
     t0 = time.perf_counter()
     done, diverged = run(

@@ -52,7 +52,7 @@ def initial_states(env, batch: int, seed: int):
 
 
 def bench_mjx(impl: str, batch: int, steps: int, reps: int, seed: int, caps: bool = True) -> dict:
-    env = make_env("ABCD", impl=impl, config=EnvConfig(contact_caps=caps).for_batch(batch))
+    env = make_env("ABCD", impl=impl, config=EnvConfig(contact_caps=caps), batch=batch)
     ids, data = initial_states(env, batch, seed)
     run = mjx_rollout_fn(env, steps)
     t0 = time.perf_counter()

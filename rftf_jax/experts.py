@@ -569,7 +569,8 @@ def expert_act(
     yaw = jnp.where(leaving, es.yaws[YAW0], es.yaws[yaw_t[prog, w]])
     grip = jnp.where(leaving, OPEN, grip_t[prog, w])
     action = servo_action(env_state, goal, yaw, grip, config.env_config, gain=config.servo_gain)
-    t_ramp = jnp.where(leaving, LEAVE_STEPS - es.leave_steps, es.t_phase) + 1
+    t_leave = LEAVE_STEPS - es.leave_steps + 1  # steps of letting go, this one included
+    t_ramp = jnp.where(leaving, t_leave, es.t_phase + 1)
     speed = jnp.minimum(jnp.where(leaving, 0.5, speed_t[prog, w]), SPEED_RAMP * t_ramp.astype(jnp.float32))
     action = action.at[:3].set(jnp.clip(action[:3], -speed, speed))
     if config.action_noise > 0:
@@ -583,7 +584,7 @@ def expert_act(
     advance = (reached | (t >= max_t[prog, w])) & ~leaving
     last = jnp.asarray(_N_STEPS)[prog] - 1
     phase = jnp.minimum(w + advance.astype(jnp.int32), last)
-    left = (dist < 0.01) & (LEAVE_STEPS - es.leave_steps + 1 >= LEAVE_MIN)
+    left = (dist < 0.01) & (t_leave >= LEAVE_MIN)
     new = es.replace(
         phase=phase,
         t_phase=jnp.where(advance | leaving, 0, t),

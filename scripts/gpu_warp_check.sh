@@ -20,7 +20,7 @@ run() {  # name timeout args...
   local name=$1 limit=$2; shift 2
   local t0=$SECONDS
   timeout "$limit" python "$@" >"$OUT/$name.log" 2>&1
-  echo "== $name: exit $? after $((SECONDS - t0)) s"; grep -v '^\s*steps ' "$OUT/$name.log" | tr '\r' '\n' | grep -v '^\s*steps ' | tail -n 40
+  echo "== $name: exit $? after $((SECONDS - t0)) s"; tr '\r' '\n' <"$OUT/$name.log" | grep -v '^\s*steps ' | tail -n 40
 }
 [ $# -eq 0 ] && set -- tasks budget eval physics chains
 for job in "$@"; do

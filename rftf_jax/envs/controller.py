@@ -126,9 +126,9 @@ def dls_step_within_limits(
     Returns:
       [n] joint displacement with lo <= q + dq <= hi.
     """
+    dq = dls_step(jac, error, damping, posture)
     free = jnp.ones(q.shape, bool)
-    for _ in range(passes + 1):  # static: a few 6x6 solves
+    for _ in range(passes):  # static: a few more 6x6 solves
+        free = free & ~(((q + dq > hi) & (dq > 0)) | ((q + dq < lo) & (dq < 0)))
         dq = dls_step(jac * free, error, damping, None if posture is None else posture * free) * free
-        over = ((q + dq > hi) & (dq > 0)) | ((q + dq < lo) & (dq < 0))
-        free = free & ~over
     return jnp.clip(q + dq, lo, hi) - q

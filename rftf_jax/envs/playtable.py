@@ -388,7 +388,7 @@ class PlaytableEnv:
             raise ValueError(
                 f"{n} envs in one batch exceed EnvConfig.warp_max_envs = {self.config.warp_max_envs}: MJX "
                 f"Warp sizes its contact buffer for the whole batch; build the env with "
-                f"EnvConfig(warp_max_envs={n}) (or more)"
+                f"make_env(..., batch={n}) or EnvConfig(warp_max_envs={n}) (or more)"
             )
 
     @staticmethod

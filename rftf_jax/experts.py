@@ -111,6 +111,14 @@ BIG = 10_000
 LEAVE_STEPS = 25  # at most this many steps to let go of a fixture a chain's last subtask left in the hand
 LEAVE_MIN = 6  # ... and at least these (the pads open)
 SWITCH_LEAVE_DY = -0.06  # off the switch handle towards the robot (up or down, the pads stay on it)
+# Drags (pushes, push_into_drawer) hold the block 1.5 cm up and slide it at 0.005 m a step: lower and
+# faster, the table's friction pulled it back along the pads and out of them (docs/experts.md).
+DRAG_DZ = 0.015
+DRAG_SPEED = 0.25
+# A vertical hand reaches x ~0.36 at the table; a drag right that ends beyond TILT_FROM_X leans the
+# hand by TILT rad about its finger axis, wrist back, so the fingers reach ~10 cm further.
+TILT = 0.8
+TILT_FROM_X = 0.36
 
 
 @dataclasses.dataclass(frozen=True)
@@ -241,8 +249,8 @@ PROGRAMS: dict[str, list] = {
     "push_into": _push(CLOSE, PLACE),
     "push_drag": [
         *_GRASP_BLOCK,
-        _wp(BLOCK0, (0, 0, 0.006), grip=CLOSE, speed=0.5, tol=0.005, max_steps=10),
-        _wp(GOAL_A, (0, 0, 0.006), grip=CLOSE, speed=0.4, tol=0.008, max_steps=50),
+        _wp(BLOCK0, (0, 0, DRAG_DZ), grip=CLOSE, speed=0.5, tol=0.005, max_steps=10),
+        _wp(GOAL_A, (0, 0, DRAG_DZ), grip=CLOSE, speed=DRAG_SPEED, tol=0.008, max_steps=80),
         _wp(GOAL_A, (0, 0, 0.0), grip=CLOSE, speed=0.5, tol=0.005, max_steps=8),
         _wp(GOAL_A, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
         _wp(GOAL_A, (0, 0, HOVER), max_steps=30),
@@ -382,6 +390,7 @@ class ExpertState:
     hold_off: jax.Array
     leave: jax.Array
     leave_steps: jax.Array
+    pitch: jax.Array
 
 
 def _only_robot(c):
@@ -514,6 +523,12 @@ def expert_init(
     else:
         raise ValueError(f"push_style must be 'drag' or 'side', got {config.push_style!r}")
 
+    # Pushing right beyond the reach of a vertical hand: tilt it about its finger axis so the wrist
+    # stays back (the tool's z axis leans towards +x; pitch p gives the tool z horizontal part
+    # -sin(p) * (cos yaw, sin yaw)).
+    # (a block lying across, finger axis along x, would lean sideways: not tilted)
+    far = is_push & (sign > 0) & (b_pos[0] + PUSH_TRAVEL > TILT_FROM_X) & (jnp.abs(jnp.cos(yaw_grasp)) > 0.5)
+    pitch = jnp.where(far, -TILT * jnp.sign(jnp.cos(yaw_grasp)), 0.0).astype(jnp.float32)
     refs = jnp.stack([tcp0, b_pos, b_pos, goal_a, goal_b, handle0])
     yaws = jnp.stack([yaw0, yaw_grasp, yaw_place, yaw_fixture])
     k_wait, k_goal = jax.random.split(key)
@@ -539,6 +554,7 @@ def expert_init(
         hold_off=jnp.where(held[block], tcp0 - b_pos, 0.0),
         leave=leave,
         leave_steps=jnp.where(on_fixture, LEAVE_STEPS, 0).astype(jnp.int32),
+        pitch=pitch,
     )
 
 
@@ -568,7 +584,10 @@ def expert_act(
     goal = jnp.where(leaving, es.leave, refs[ref_t[prog, w]] + off_t[prog, w] + noise + shift)
     yaw = jnp.where(leaving, es.yaws[YAW0], es.yaws[yaw_t[prog, w]])
     grip = jnp.where(leaving, OPEN, grip_t[prog, w])
-    action = servo_action(env_state, goal, yaw, grip, config.env_config, gain=config.servo_gain)
+    pitch = jnp.where(leaving, 0.0, es.pitch)
+    action = servo_action(
+        env_state, goal, yaw, grip, config.env_config, gain=config.servo_gain, goal_pitch=pitch
+    )
     t_leave = LEAVE_STEPS - es.leave_steps + 1  # steps of letting go, this one included
     t_ramp = jnp.where(leaving, t_leave, es.t_phase + 1)
     speed = jnp.minimum(jnp.where(leaving, 0.5, speed_t[prog, w]), SPEED_RAMP * t_ramp.astype(jnp.float32))
@@ -578,7 +597,9 @@ def expert_act(
         action = action.at[:6].set(jnp.clip(action[:6] + eps, -1.0, 1.0))
 
     dist = jnp.linalg.norm(env_state.info.tcp_pos - goal)
-    yaw_err = jnp.abs(wrap_angle(yaw - env_state.target_euler[2]))
+    yaw_err = jnp.maximum(
+        jnp.abs(wrap_angle(yaw - env_state.target_euler[2])), jnp.abs(pitch - env_state.target_euler[1])
+    )
     t = es.t_phase + 1
     reached = (dist < tol_t[prog, w]) & (yaw_err < YAW_TOL) & (t >= min_t[prog, w] + es.extra_wait[w])
     advance = (reached | (t >= max_t[prog, w])) & ~leaving

@@ -223,3 +223,21 @@ def test_chained_start_lets_go_of_the_switch(fns):
     assert second_started.all(), chains
     assert left.all(), left  # the pads were on the handle when the next subtask began
     assert ok.all(), dict(zip([c[1] for c in chains], ok.tolist(), strict=True))
+
+
+def test_pushes_right_at_the_edge_of_the_reach(fns):
+    """Blocks at x 0.23-0.35 pushed right end beyond the reach of a vertical hand (~0.36): the expert
+    leans the hand about its finger axis (pitch), and the push to the left does not. Without the lean
+    (with the drag raised and slowed or not) the first and third of these fail."""
+    reset, _, init, _, _, _ = fns
+    tasks = ["push_red_block_right", "push_blue_block_right", "push_pink_block_right", "push_red_block_left"]
+    seed = 6  # the three blocks at x 0.35, 0.23 and 0.33; the left push's at 0.0
+    keys = jax.random.split(jax.random.PRNGKey(seed), 4)
+    tid = jnp.asarray([symbolic.TASK_NAMES.index(t) for t in tasks], jnp.int32)
+    state = reset(
+        keys, jnp.full(4, SCENE_D, jnp.int32), jnp.asarray(np.stack([init_codes(t) for t in tasks]))
+    )
+    pitch = np.abs(np.asarray(init(keys, tid, state).pitch))
+    np.testing.assert_allclose(pitch, [experts.TILT] * 3 + [0.0])
+    ok, ever = run_batch(fns, tasks, seed=seed, n_steps=200)
+    assert ever.all(), dict(zip(tasks, ok.tolist(), ever.tolist(), strict=True))

@@ -30,6 +30,7 @@ def servo_action(
     gripper: jax.Array,
     config: EnvConfig | None = None,
     gain: float = 1.0,
+    goal_pitch: jax.Array | float = 0.0,
 ) -> jax.Array:
     """[7] cartesian_rel action that drives the target pose toward (goal_pos [3], goal_yaw []),
     keeping the tool pointing down (roll pi, pitch 0); `gripper` is -1 (close) or +1 (open).
@@ -39,7 +40,7 @@ def servo_action(
     """
     config = config or EnvConfig()
     dpos = gain * (goal_pos - state.info.tcp_pos) / config.pos_scale
-    goal_euler = jnp.stack([jnp.pi, 0.0, goal_yaw])
+    goal_euler = jnp.stack([jnp.pi, jnp.asarray(goal_pitch, jnp.float32), goal_yaw])
     deul = wrap_angle(goal_euler - state.target_euler) / config.rot_scale
     return jnp.concatenate(
         [

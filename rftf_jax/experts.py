@@ -119,6 +119,7 @@ DRAG_SPEED = 0.25
 # hand by TILT rad about its finger axis, wrist back, so the fingers reach ~10 cm further.
 TILT = 0.8
 TILT_FROM_X = 0.36
+SWITCH_TILT_FROM_X = 0.15  # the switch_down handle's x beyond which the hand leans
 
 
 @dataclasses.dataclass(frozen=True)
@@ -528,7 +529,12 @@ def expert_init(
     # -sin(p) * (cos yaw, sin yaw)).
     # (a block lying across, finger axis along x, would lean sideways: not tilted)
     far = is_push & (sign > 0) & (b_pos[0] + PUSH_TRAVEL > TILT_FROM_X) & (jnp.abs(jnp.cos(yaw_grasp)) > 0.5)
-    pitch = jnp.where(far, -TILT * jnp.sign(jnp.cos(yaw_grasp)), 0.0).astype(jnp.float32)
+    pitch = jnp.where(far, -TILT * jnp.sign(jnp.cos(yaw_grasp)), 0.0)
+    # The switch handle on the desk's right (scenes A, D: x 0.3), high while the bulb is on, lies beyond
+    # a vertical hand's reach: lean away from the robot (+y; the finger axis is along x there). On the
+    # left (B, C) leaning made it worse.
+    far_switch = (program == PROGRAM_NAMES.index("switch_down")) & (handle0[0] > SWITCH_TILT_FROM_X)
+    pitch = jnp.where(far_switch, -TILT * jnp.sign(jnp.sin(yaw_fixture)), pitch).astype(jnp.float32)
     refs = jnp.stack([tcp0, b_pos, b_pos, goal_a, goal_b, handle0])
     yaws = jnp.stack([yaw0, yaw_grasp, yaw_place, yaw_fixture])
     k_wait, k_goal = jax.random.split(key)

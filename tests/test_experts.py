@@ -241,3 +241,20 @@ def test_pushes_right_at_the_edge_of_the_reach(fns):
     np.testing.assert_allclose(pitch, [experts.TILT] * 3 + [0.0])
     ok, ever = run_batch(fns, tasks, seed=seed, n_steps=200)
     assert ever.all(), dict(zip(tasks, ok.tolist(), ever.tolist(), strict=True))
+
+
+def test_turn_off_lightbulb_with_the_switch_high(fns):
+    """In scene D the switch sits at x 0.3; near the top of its travel (0.096-0.099 of 0.1 here, three
+    of four) its handle is beyond a vertical hand's reach, and the expert leans the hand away from the
+    robot. Upright, the pads stop short of the handle and the two at 0.099 fail."""
+    reset, _, init, _, _, _ = fns
+    tasks = ["turn_off_lightbulb"] * 4
+    seed = 4
+    keys = jax.random.split(jax.random.PRNGKey(seed), 4)
+    tid = jnp.asarray([symbolic.TASK_NAMES.index(t) for t in tasks], jnp.int32)
+    codes = jnp.asarray(np.stack([init_codes(t) for t in tasks]))
+    state = reset(keys, jnp.full(4, SCENE_D, jnp.int32), codes)
+    assert (np.asarray(state.info.switch) > 0.095).sum() == 3
+    np.testing.assert_allclose(np.abs(np.asarray(init(keys, tid, state).pitch)), experts.TILT)
+    _, ever = run_batch(fns, tasks, seed=seed, n_steps=150)
+    assert ever.all(), ever.tolist()

@@ -92,7 +92,10 @@ YAW0, GRASP, PLACE, FIXTURE = range(4)
 OPEN, CLOSE = 1.0, -1.0
 
 CARRY_Z = 0.6  # tcp height while carrying a block (its bottom clears every block top)
-CARRY_SPEED = 0.3  # x 0.02 m a step: faster carries shake a block out of the pads along its long axis
+# x 0.02 m a step. At 0.3 a block lifted near the reach edge (x ~0.3) slid out of the pads along its
+# long axis in the first 10 steps of the carry (docs/experts.md); a carry may then take 200 steps.
+CARRY_SPEED = 0.15
+CARRY_MAX = 200
 LIFT_UP = 0.12  # lift height above the block's start
 HOVER = 0.08  # approach height above a press point or handle
 BLOCK_HOVER = 0.08  # approach height above a block
@@ -193,7 +196,7 @@ def _place(dz):
     """Lift, carry above GOAL_A, lower the block to `dz` above GOAL_A, let go, back off."""
     return [
         *_LIFT,
-        _wp(GOAL_B, yaw=PLACE, grip=CLOSE, speed=CARRY_SPEED, tol=0.015, max_steps=120, steer=MEASURE),
+        _wp(GOAL_B, yaw=PLACE, grip=CLOSE, speed=CARRY_SPEED, tol=0.015, max_steps=CARRY_MAX, steer=MEASURE),
         _wp(GOAL_A, (0, 0, dz), yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.006, max_steps=40, steer=SHIFTED),
         _wp(GOAL_A, (0, 0, dz), yaw=PLACE, grip=OPEN, tol=1.0, min_steps=10, max_steps=10, steer=SHIFTED),
         _wp(GOAL_A, (0, 0, 0.1), yaw=PLACE, grip=OPEN, max_steps=30, steer=SHIFTED),

@@ -41,7 +41,9 @@ the tcp, is put on the target.
 
 Choices and differences from CALVIN's demonstrations:
 - push_{color}_block_{left,right} default to a *drag* (`ExpertConfig.push_style="drag"`): grasp the
-  block, slide it 15 cm along x on the table, let go. The closed-finger side push ("side") needs the
+  block, slide it 15 cm along x held 1.5 cm above the table, set it down, let go; a drag right that
+  ends beyond a vertical hand's reach leans the hand about its finger axis (`TILT`). switch_down
+  leans likewise when the switch is on the desk's right. The closed-finger side push ("side") needs the
   tcp beside the block, beyond the arm's reach for blocks at x > 0.3 in scenes C/D.
 - push_into_drawer drags too: the block is grasped, slid over the table's front edge to y = -0.31
   above the open drawer (x kept in the drawer's width) and let go. With "side", closed pads push it

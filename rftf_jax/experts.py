@@ -529,10 +529,9 @@ def expert_init(
     else:
         raise ValueError(f"push_style must be 'drag' or 'side', got {config.push_style!r}")
 
-    # Pushing right beyond the reach of a vertical hand: tilt it about its finger axis so the wrist
-    # stays back (the tool's z axis leans towards +x; pitch p gives the tool z horizontal part
-    # -sin(p) * (cos yaw, sin yaw)).
-    # (a block lying across, finger axis along x, would lean sideways: not tilted)
+    # Pushing right beyond the reach of a vertical hand: lean it about its finger axis so the wrist
+    # stays back (pitch p gives the tool's z axis the horizontal part -sin(p) * (cos yaw, sin yaw), so
+    # the sign follows the grasp yaw). A block lying across (finger axis along x) would lean sideways.
     far = is_push & (sign > 0) & (b_pos[0] + PUSH_TRAVEL > TILT_FROM_X) & (jnp.abs(jnp.cos(yaw_grasp)) > 0.5)
     pitch = jnp.where(far, -TILT * jnp.sign(jnp.cos(yaw_grasp)), 0.0)
     # The switch handle on the desk's right (scenes A, D: x 0.3), high while the bulb is on, lies beyond
@@ -608,11 +607,11 @@ def expert_act(
         action = action.at[:6].set(jnp.clip(action[:6] + eps, -1.0, 1.0))
 
     dist = jnp.linalg.norm(env_state.info.tcp_pos - goal)
-    yaw_err = jnp.maximum(
+    turn_err = jnp.maximum(  # yaw and the lean both within YAW_TOL
         jnp.abs(wrap_angle(yaw - env_state.target_euler[2])), jnp.abs(pitch - env_state.target_euler[1])
     )
     t = es.t_phase + 1
-    reached = (dist < tol_t[prog, w]) & (yaw_err < YAW_TOL) & (t >= min_t[prog, w] + es.extra_wait[w])
+    reached = (dist < tol_t[prog, w]) & (turn_err < YAW_TOL) & (t >= min_t[prog, w] + es.extra_wait[w])
     advance = (reached | (t >= max_t[prog, w])) & ~leaving
     last = jnp.asarray(_N_STEPS)[prog] - 1
     phase = jnp.minimum(w + advance.astype(jnp.int32), last)

@@ -33,7 +33,8 @@ def servo_action(
     goal_pitch: jax.Array | float = 0.0,
 ) -> jax.Array:
     """[7] cartesian_rel action that drives the target pose toward (goal_pos [3], goal_yaw []),
-    keeping the tool pointing down (roll pi, pitch 0); `gripper` is -1 (close) or +1 (open).
+    keeping the tool pointing down (roll pi) and leaning it by `goal_pitch` [] (0: vertical) about
+    its finger axis; `gripper` is -1 (close) or +1 (open).
 
     The position part steers the tcp (not the accumulated target) so that it cannot wind up; the
     rotation part steers the accumulated target orientation, as CALVIN's relative actions do.

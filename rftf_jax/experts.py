@@ -155,12 +155,17 @@ class ExpertConfig:
 
 
 # --------------------------------------------------------------------------------------------------
-# Programs: (ref, offset, yaw, gripper, speed, tol, min_steps, max_steps, steer)
+# Programs: (ref, offset, yaw, gripper, speed, tol, min_steps, max_steps, steer, settle)
 # steer: MEASURE: the block's offset in the hand (tcp - block) is recorded while it is held; SHIFTED: the
 # goal is where the *held block* should go, so the tcp goal is shifted by the last recorded offset and a
 # block that slid in the pads still lands on target. (Shifting by the live offset instead feeds back: a
 # block that slips against the motion moves the goal further on, and the tcp runs away from it.)
 NO_STEER, MEASURE, SHIFTED = 0, 1, 2
+# settle: the waypoint is reached only once the controller's target is also within tol of the tcp.
+# The env's target runs up to `max_lead` ahead of a lagging arm; near the edge of the reach the arm
+# lags ~4 cm, so a hover "reached" in passing overshoots by that much and the descent that follows
+# lands a finger on the block's top (docs/experts.md, session 10).
+SETTLE_TOL = 0.01
 
 
 def _wp(
@@ -173,8 +178,9 @@ def _wp(
     min_steps=0,
     max_steps=60,
     steer=NO_STEER,
+    settle=False,
 ):
-    return (ref, tuple(off), yaw, grip, speed, tol, min_steps, max_steps, steer)
+    return (ref, tuple(off), yaw, grip, speed, tol, min_steps, max_steps, steer, settle)
 
 
 def _hold(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN, steer=NO_STEER):
@@ -182,8 +188,8 @@ def _hold(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN, steer=NO_STEER):
 
 
 _GRASP_BLOCK = [
-    _wp(BLOCK, (0, 0, BLOCK_HOVER), tol=0.01, max_steps=60),
-    _wp(BLOCK, (0, 0, 0), speed=0.5, tol=0.006, min_steps=4, max_steps=30),
+    _wp(BLOCK, (0, 0, BLOCK_HOVER), tol=0.01, max_steps=60, settle=True),
+    _wp(BLOCK, (0, 0, 0), speed=0.25, tol=0.006, min_steps=4, max_steps=40),
     _wp(BLOCK0, (0, 0, 0), grip=CLOSE, min_steps=15, max_steps=15, tol=1.0),
 ]
 _LIFT = [
@@ -293,12 +299,13 @@ def _program_tables():
     mins = np.zeros((n_p, N_WAYPOINTS), np.int32)
     maxs = np.zeros((n_p, N_WAYPOINTS), np.int32)
     steer = np.zeros((n_p, N_WAYPOINTS), np.int32)
+    settle = np.zeros((n_p, N_WAYPOINTS), bool)
     for p, prog in enumerate(PROGRAMS.values()):
         prog = prog + [prog[-1]] * (N_WAYPOINTS - len(prog))  # pad with the final hold
-        for w, (r, o, y, g, s, t, mn, mx, st) in enumerate(prog):
+        for w, (r, o, y, g, s, t, mn, mx, st, se) in enumerate(prog):
             ref[p, w], off[p, w], yaw[p, w], grip[p, w] = r, o, y, g
-            speed[p, w], tol[p, w], mins[p, w], maxs[p, w], steer[p, w] = s, t, mn, mx, st
-    return ref, off, yaw, grip, speed, tol, mins, maxs, steer
+            speed[p, w], tol[p, w], mins[p, w], maxs[p, w], steer[p, w], settle[p, w] = s, t, mn, mx, st, se
+    return ref, off, yaw, grip, speed, tol, mins, maxs, steer, settle
 
 
 _TABLES = _program_tables()
@@ -578,7 +585,9 @@ def expert_act(
     """One expert action [7] (cartesian_rel) and the updated expert memory."""
     es = expert_state
     prog = es.program
-    ref_t, off_t, yaw_t, grip_t, speed_t, tol_t, min_t, max_t, steer_t = (jnp.asarray(t) for t in _TABLES)
+    ref_t, off_t, yaw_t, grip_t, speed_t, tol_t, min_t, max_t, steer_t, settle_t = (
+        jnp.asarray(t) for t in _TABLES
+    )
     w = es.phase
     info = env_state.info
     b_pos = info.block_pos[es.block]
@@ -611,7 +620,11 @@ def expert_act(
         jnp.abs(wrap_angle(yaw - env_state.target_euler[2])), jnp.abs(pitch - env_state.target_euler[1])
     )
     t = es.t_phase + 1
-    reached = (dist < tol_t[prog, w]) & (turn_err < YAW_TOL) & (t >= min_t[prog, w] + es.extra_wait[w])
+    lag = jnp.linalg.norm(env_state.target_pos - env_state.info.tcp_pos)
+    settled = ~settle_t[prog, w] | (lag < SETTLE_TOL)
+    reached = (
+        (dist < tol_t[prog, w]) & settled & (turn_err < YAW_TOL) & (t >= min_t[prog, w] + es.extra_wait[w])
+    )
     advance = (reached | (t >= max_t[prog, w])) & ~leaving
     last = jnp.asarray(_N_STEPS)[prog] - 1
     phase = jnp.minimum(w + advance.astype(jnp.int32), last)

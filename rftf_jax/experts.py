@@ -188,9 +188,18 @@ def _hold(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN, steer=NO_STEER):
 
 
 _GRASP_BLOCK = [
+    _wp(BLOCK, (0, 0, BLOCK_HOVER), tol=0.01, max_steps=60),
+    _wp(BLOCK, (0, 0, 0), speed=0.5, tol=0.006, min_steps=4, max_steps=30),
+    _wp(BLOCK0, (0, 0, 0), grip=CLOSE, min_steps=15, max_steps=15, tol=1.0),
+]
+# A rotation grasps with the hand turned 45 deg from its rest yaw, where near the reach edge the arm
+# lags most: it settles above the block and goes down at half the speed. (The same for every block
+# grasp made the single-task table better, 417 -> 423 of 432, but CALVIN's chains worse, 4.115 ->
+# 3.927 on the 96 in D: docs/experts.md, session 10.)
+_GRASP_BLOCK_TURNED = [
     _wp(BLOCK, (0, 0, BLOCK_HOVER), tol=0.01, max_steps=60, settle=True),
     _wp(BLOCK, (0, 0, 0), speed=0.25, tol=0.006, min_steps=4, max_steps=40),
-    _wp(BLOCK0, (0, 0, 0), grip=CLOSE, min_steps=15, max_steps=15, tol=1.0),
+    _GRASP_BLOCK[2],
 ]
 _LIFT = [
     *_GRASP_BLOCK,
@@ -247,7 +256,7 @@ PROGRAMS: dict[str, list] = {
     "lift": [*_LIFT, _hold(BLOCK0, (0, 0, LIFT_UP), grip=CLOSE)],
     "place": _place(0.012),
     "rotate": [
-        *_GRASP_BLOCK,
+        *_GRASP_BLOCK_TURNED,
         _wp(BLOCK0, (0, 0, 0.015), grip=CLOSE, speed=0.5, max_steps=12),
         _wp(BLOCK0, (0, 0, 0.015), yaw=PLACE, grip=CLOSE, tol=0.006, min_steps=20, max_steps=50),
         _wp(BLOCK0, (0, 0, 0.003), yaw=PLACE, grip=CLOSE, speed=0.5, tol=0.005, max_steps=12),

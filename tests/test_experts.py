@@ -258,3 +258,14 @@ def test_turn_off_lightbulb_with_the_switch_high(fns):
     np.testing.assert_allclose(np.abs(np.asarray(init(keys, tid, state).pitch)), experts.TILT)
     _, ever = run_batch(fns, tasks, seed=seed, n_steps=150)
     assert ever.all(), ever.tolist()
+
+
+def test_rotations_at_the_edge_of_the_reach(fns):
+    """A rotation grasps with the hand turned 45 degrees; with the block at x ~0.35 the arm lags its
+    target by ~4 cm there, so the grasp waits above the block for it (`settle`) and goes down slowly.
+    Without that, seed 6's red block (x 0.349) and seed 20's blue block (x 0.347) were knocked aside."""
+    tasks = ["rotate_red_block_right", "rotate_blue_block_left"]
+    tasks += ["rotate_pink_block_right", "rotate_pink_block_left"]
+    for seed in (6, 20):
+        _, ever = run_batch(fns, tasks, seed=seed, n_steps=160)
+        assert ever.all(), (seed, dict(zip(tasks, ever.tolist(), strict=True)))

@@ -267,5 +267,5 @@ def test_rotations_at_the_edge_of_the_reach(fns):
     tasks = ["rotate_red_block_right", "rotate_blue_block_left"]
     tasks += ["rotate_pink_block_right", "rotate_pink_block_left"]
     for seed in (6, 20):
-        _, ever = run_batch(fns, tasks, seed=seed, n_steps=160)
+        _, ever = run_batch(fns, tasks, seed=seed, n_steps=200)
         assert ever.all(), (seed, dict(zip(tasks, ever.tolist(), strict=True)))

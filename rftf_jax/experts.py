@@ -548,7 +548,9 @@ def expert_init(
     # Pushing right beyond the reach of a vertical hand: lean it about its finger axis so the wrist
     # stays back (pitch p gives the tool's z axis the horizontal part -sin(p) * (cos yaw, sin yaw), so
     # the sign follows the grasp yaw). A block lying across (finger axis along x) would lean sideways.
+    # (Only a drag: the side push's closed fingers are not aligned with the grasp yaw.)
     far = is_push & (sign > 0) & (b_pos[0] + PUSH_TRAVEL > TILT_FROM_X) & (jnp.abs(jnp.cos(yaw_grasp)) > 0.5)
+    far = far & (config.push_style == "drag")
     pitch = jnp.where(far, -TILT * jnp.sign(jnp.cos(yaw_grasp)), 0.0)
     # The switch handle on the desk's right (scenes A, D: x 0.3), high while the bulb is on, lies beyond
     # a vertical hand's reach: lean away from the robot (+y; the finger axis is along x there). On the

@@ -239,6 +239,9 @@ def test_pushes_right_at_the_edge_of_the_reach(fns):
     )
     pitch = np.abs(np.asarray(init(keys, tid, state).pitch))
     np.testing.assert_allclose(pitch, [experts.TILT] * 3 + [0.0])
+    side = experts.ExpertConfig(push_style="side")  # closed fingers beside the block: no lean
+    side_init = jax.jit(jax.vmap(functools.partial(experts.expert_init, config=side)))
+    np.testing.assert_allclose(np.asarray(side_init(keys, tid, state).pitch), 0.0)
     ok, ever = run_batch(fns, tasks, seed=seed, n_steps=200)
     assert ever.all(), dict(zip(tasks, ok.tolist(), ever.tolist(), strict=True))
 

@@ -53,7 +53,8 @@ Choices and differences from CALVIN's demonstrations:
   = "free"`: right when the slider is left, left when it is right). CALVIN's symbolic effect names the
   other side (slider=right -> block slider_right); "symbolic" follows that instead. Our door does not
   collide, so both are reachable.
-- rotate grasps the block, lifts it 1.5 cm, turns it by 90 deg about z, sets it down and lets go.
+- rotate grasps the block, lifts it 1.5 cm, turns it by 90 deg about z, sets it down and lets go; its
+  grasp waits above the block until the arm has caught up with the controller's target (`settle`).
 - Fixtures are grasped (drawer bar, slider handle, switch handle) and moved; the button is pressed
   with closed fingers, pads 1.8 cm below the cap's top.
 """
@@ -161,7 +162,7 @@ class ExpertConfig:
 # block that slid in the pads still lands on target. (Shifting by the live offset instead feeds back: a
 # block that slips against the motion moves the goal further on, and the tcp runs away from it.)
 NO_STEER, MEASURE, SHIFTED = 0, 1, 2
-# settle: the waypoint is reached only once the controller's target is also within tol of the tcp.
+# settle: the waypoint is reached only once the controller's target is also within SETTLE_TOL of the tcp.
 # The env's target runs up to `max_lead` ahead of a lagging arm; near the edge of the reach the arm
 # lags ~4 cm, so a hover "reached" in passing overshoots by that much and the descent that follows
 # lands a finger on the block's top (docs/experts.md, session 10).
@@ -399,6 +400,7 @@ class ExpertState:
         with the pads closed on no block: in a chain the next subtask begins the moment the last
         one's rule fires, with the pads still on a handle or button.
       leave_steps: [] int32 steps of that left (0: none, or done).
+      pitch: [] the hand's lean (rad) about its finger axis for the whole program (0: vertical).
     """
 
     program: jax.Array

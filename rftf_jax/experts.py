@@ -188,20 +188,21 @@ def _hold(ref, off=(0.0, 0.0, 0.0), yaw=GRASP, grip=OPEN, steer=NO_STEER):
     return _wp(ref, off, yaw, grip, max_steps=BIG, steer=steer)
 
 
-_GRASP_BLOCK = [
-    _wp(BLOCK, (0, 0, BLOCK_HOVER), tol=0.01, max_steps=60),
-    _wp(BLOCK, (0, 0, 0), speed=0.5, tol=0.006, min_steps=4, max_steps=30),
-    _wp(BLOCK0, (0, 0, 0), grip=CLOSE, min_steps=15, max_steps=15, tol=1.0),
-]
+def _grasp_block(settle=False, descent_speed=0.5, descent_max=30):
+    """Hover above the block, go down onto it, close the pads."""
+    return [
+        _wp(BLOCK, (0, 0, BLOCK_HOVER), tol=0.01, max_steps=60, settle=settle),
+        _wp(BLOCK, (0, 0, 0), speed=descent_speed, tol=0.006, min_steps=4, max_steps=descent_max),
+        _wp(BLOCK0, (0, 0, 0), grip=CLOSE, min_steps=15, max_steps=15, tol=1.0),
+    ]
+
+
+_GRASP_BLOCK = _grasp_block()
 # A rotation grasps with the hand turned 45 deg from its rest yaw, where near the reach edge the arm
 # lags most: it settles above the block and goes down at half the speed. (The same for every block
 # grasp made the single-task table better, 417 -> 423 of 432, but CALVIN's chains worse, 4.115 ->
 # 3.927 on the 96 in D: docs/experts.md, session 10.)
-_GRASP_BLOCK_TURNED = [
-    _wp(BLOCK, (0, 0, BLOCK_HOVER), tol=0.01, max_steps=60, settle=True),
-    _wp(BLOCK, (0, 0, 0), speed=0.25, tol=0.006, min_steps=4, max_steps=40),
-    _GRASP_BLOCK[2],
-]
+_GRASP_BLOCK_TURNED = _grasp_block(settle=True, descent_speed=0.25, descent_max=40)
 _LIFT = [
     *_GRASP_BLOCK,
     _wp(BLOCK0, (0, 0, 0.03), grip=CLOSE, speed=0.25, max_steps=20),
@@ -633,7 +634,7 @@ def expert_act(
         jnp.abs(wrap_angle(yaw - env_state.target_euler[2])), jnp.abs(pitch - env_state.target_euler[1])
     )
     t = es.t_phase + 1
-    lag = jnp.linalg.norm(env_state.target_pos - env_state.info.tcp_pos)
+    lag = jnp.linalg.norm(env_state.target_pos - info.tcp_pos)
     settled = ~settle_t[prog, w] | (lag < SETTLE_TOL)
     reached = (
         (dist < tol_t[prog, w]) & settled & (turn_err < YAW_TOL) & (t >= min_t[prog, w] + es.extra_wait[w])

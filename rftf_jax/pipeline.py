@@ -127,10 +127,11 @@ def _paper() -> Preset:
         # mean-regression loss is BCConfig's default (bc.py). H200: 70-115 s a run, compile included.
         bc=bc.BCConfig(batch=256, lr=1e-3, steps=12_000, save_every=4000, model=m),
         bc_budgets=(5, 20),
-        # the paper's 32 windows a step and lr 1e-5, but 30 epochs: our dataset is far smaller than
-        # CALVIN's; on the H200 (2026-12-16) 10 epochs of 70 steps went 0.684 -> 0.880 ABC-val
-        # ordering accuracy, still rising by ~0.01 an epoch; it trains at ~45 steps/s there.
-        value=value_train.ValueTrainConfig(epochs=30, model=m),
+        # the paper's 32 windows of 8 frames, but lr 3e-4 (the paper's 1e-5 fine-tunes a pre-trained
+        # VLA; ours starts from a small BC model): on the H200 (2026-12-16) 10 epochs at 1e-5 reached
+        # only 0.880 ABC-val ordering accuracy; on the CPU (bench/value_sweep.py, 258 episodes,
+        # docs/results.md) 150 steps at 3e-4 gave 0.931 against 0.832 at 1e-5, then a plateau.
+        value=value_train.ValueTrainConfig(lr=3e-4, epochs=8, model=m),
         ppo=finetune.FinetuneConfig(num_envs=250, horizon=360, lr=3e-5, minibatches=10),
         ppo_episodes=1000,
         eval_sequences=1000,

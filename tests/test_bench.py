@@ -162,3 +162,24 @@ def test_expert_chains_reports_every_failure(tmp_path):
     assert {r["prev"] for r in result["failures"]} == {"(reset)"}
     assert sum(p["attempts"] for p in result["pairs"]) == 2 and sum(p["wins"] for p in result["pairs"]) == 0
     assert all(len(r["tcp"]) == 3 and not r["diverged"] for r in result["failures"])
+
+
+def test_value_sweep_trains_each_learning_rate(tmp_path):
+    """bench/value_sweep.py at the tiny preset, two learning rates, one epoch of 3 steps each: one row of
+    per-epoch validation accuracy per rate, each from its own checkpoint directory."""
+    import value_sweep
+    from test_value_train import synthetic_dataset
+
+    ds = synthetic_dataset(tmp_path / "demos", episodes=12)
+    out = tmp_path / "sweep.json"
+    argv = ["--data", str(ds), "--lrs", "1e-4,1e-3", "--epochs", "1", "--steps-per-epoch", "3",
+            "--preset", "tiny", "--work-dir", str(tmp_path / "work"), "--out", str(out)]  # fmt: skip
+    assert value_sweep.main(argv) == 0
+    result = json.loads(out.read_text())
+    assert set(result["lrs"]) == {"0.0001", "0.001"}
+    for r in result["lrs"].values():
+        assert len(r["val_ordering_accuracy"]) == 1 and 0.0 <= r["val_ordering_accuracy"][0] <= 1.0
+        assert r["val_episodes"] >= 1
+    assert sorted(p.name for p in (tmp_path / "work").iterdir() if p.is_dir()) == ["lr0.0001", "lr0.001"]
+    with pytest.raises(SystemExit):
+        value_sweep.main(["--data", str(ds), "--lrs", "fast"])

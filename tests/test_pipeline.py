@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from rftf_jax import evaluate, pipeline
+from rftf_jax import evaluate, pipeline, value_train
 from rftf_jax.tasks import instructions, symbolic
 
 
@@ -55,8 +55,10 @@ def test_presets():
     paper = pipeline.get_preset("paper")
     assert paper.eval_sequences == 1000 and paper.eval_seeds == (0, 1, 2) and paper.eval_max_steps == 360
     assert paper.ppo.eta_success == 0.25 and paper.ppo.eta_failure == 1.0
-    v = paper.value  # the paper's 4 x 8 windows and lr 1e-5; 30 passes over our smaller dataset
-    assert (v.windows, v.lr, v.epochs, v.steps_per_epoch) == (32, 1e-5, 30, None)
+    v = paper.value  # the paper's 4 x 8 windows; lr 3e-4 and 8 passes (bench/value_sweep.py)
+    assert (v.windows, v.window, v.lr, v.epochs, v.steps_per_epoch) == (32, 8, 3e-4, 8, None)
+    # value_train's own defaults stay the paper's: lr 1e-5, one epoch
+    assert (value_train.ValueTrainConfig().lr, value_train.ValueTrainConfig().epochs) == (1e-5, 1)
     # demonstrations: DART's execution noise with clean labels, jittered goals (docs/results.md)
     assert paper.demo_exec_noise == pipeline.DEMO_EXEC_NOISE > 0 and paper.demo_expert.action_noise == 0
     for p in (tiny, paper):

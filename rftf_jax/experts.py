@@ -54,7 +54,8 @@ Choices and differences from CALVIN's demonstrations:
   other side (slider=right -> block slider_right); "symbolic" follows that instead. Our door does not
   collide, so both are reachable.
 - rotate grasps the block, lifts it 1.5 cm, turns it by 90 deg about z, sets it down and lets go; its
-  grasp waits above the block until the arm has caught up with the controller's target (`settle`).
+  grasp waits above the block until the arm has caught up with the controller's target (`settle`), as
+  does every grasp of a block on the cabinet's shelf (`ExpertState.settle_hover`).
 - Fixtures are grasped (drawer bar, slider handle, switch handle) and moved; the button is pressed
   with closed fingers, pads 1.8 cm below the cap's top.
 """
@@ -167,6 +168,11 @@ NO_STEER, MEASURE, SHIFTED = 0, 1, 2
 # lags ~4 cm, so a hover "reached" in passing overshoots by that much and the descent that follows
 # lands a finger on the block's top (docs/experts.md, session 10).
 SETTLE_TOL = 0.01
+# A block on the cabinet's shelf (y 0.05-0.12, the back of the reach) is approached with the target
+# ~5 cm ahead of the arm: a hover reached in passing overshot by 3 cm and the descent swept the block
+# along the shelf. Programs that begin with a block grasp settle their hover there (docs/experts.md,
+# session 11).
+SHELF_SETTLE_PROGRAMS = ("lift", "place", "push_drag")
 
 
 def _wp(
@@ -402,6 +408,8 @@ class ExpertState:
         one's rule fires, with the pads still on a handle or button.
       leave_steps: [] int32 steps of that left (0: none, or done).
       pitch: [] the hand's lean (rad) about its finger axis for the whole program (0: vertical).
+      settle_hover: [] bool, the first waypoint (the hover above the block) settles whatever the
+        program's table says: set for a block grasped from the cabinet's shelf.
     """
 
     program: jax.Array
@@ -416,6 +424,7 @@ class ExpertState:
     leave: jax.Array
     leave_steps: jax.Array
     pitch: jax.Array
+    settle_hover: jax.Array
 
 
 def _only_robot(c):
@@ -572,6 +581,8 @@ def expert_init(
     back = jnp.where(near_switch, jnp.array([0.0, SWITCH_LEAVE_DY, 0.0]), jnp.array([0.0, 0.0, HOVER]))
     leave = tcp0 + back
     uses_lift = program == PROGRAM_NAMES.index("place")
+    grasp_first = jnp.isin(program, jnp.array([PROGRAM_NAMES.index(p) for p in SHELF_SETTLE_PROGRAMS]))
+    settle_hover = grasp_first & c[block, SLIDER] & ~held[block]
     phase0 = jnp.where(uses_lift & held[block] & (kind != K_UNSTACK), CARRY_PHASE, 0)
     return ExpertState(
         program=program.astype(jnp.int32),
@@ -586,6 +597,7 @@ def expert_init(
         leave=leave,
         leave_steps=jnp.where(on_fixture, LEAVE_STEPS, 0).astype(jnp.int32),
         pitch=pitch,
+        settle_hover=settle_hover,
     )
 
 
@@ -635,7 +647,7 @@ def expert_act(
     )
     t = es.t_phase + 1
     lag = jnp.linalg.norm(env_state.target_pos - info.tcp_pos)
-    settled = ~settle_t[prog, w] | (lag < SETTLE_TOL)
+    settled = ~(settle_t[prog, w] | (es.settle_hover & (w == 0))) | (lag < SETTLE_TOL)
     reached = (
         (dist < tol_t[prog, w]) & settled & (turn_err < YAW_TOL) & (t >= min_t[prog, w] + es.extra_wait[w])
     )

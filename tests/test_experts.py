@@ -272,3 +272,33 @@ def test_rotations_at_the_edge_of_the_reach(fns):
     for seed in (6, 20):
         _, ever = run_batch(fns, tasks, seed=seed, n_steps=200)
         assert ever.all(), (seed, dict(zip(tasks, ever.tolist(), strict=True)))
+
+
+def test_a_grasp_from_the_shelf_waits_for_the_arm(fns):
+    """A block on the cabinet's shelf is approached with the target ~5 cm ahead of the arm; its hover
+    is left only once the arm has caught up with the target (lag < SETTLE_TOL), as for rotations; a
+    table block's lift keeps the plain hover. (In scene C the unsettled hover overshot by 3 cm and the
+    descent swept the block along the shelf: 5 of 18 traced lifts; docs/experts.md, session 11.)"""
+    reset, step, init, act, rules, placing = fns
+    tasks = ["lift_pink_block_slider", "lift_red_block_table"]
+    tid = jnp.asarray([symbolic.TASK_NAMES.index(t) for t in tasks], jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(2), len(tasks))
+    codes = jnp.asarray(np.stack([init_codes(t) for t in tasks]))
+    state = reset(keys, jnp.full(len(tasks), SCENE_D, jnp.int32), codes)
+    rest = jnp.zeros((len(tasks), 7)).at[:, 6].set(1.0)
+    for _ in range(3):
+        state = step(state, rest)
+    es = init(keys, tid, state)
+    assert np.asarray(es.settle_hover).tolist() == [True, False]
+    # Put the tcp on the hover goal with the grasp yaw reached, the target either on it or 3 cm ahead.
+    block = np.asarray(state.info.block_pos)[np.arange(2), np.asarray(es.block)]
+    hover = jnp.asarray(block + np.array([0.0, 0.0, experts.BLOCK_HOVER]), jnp.float32)
+    euler = state.target_euler.at[:, 1].set(0.0).at[:, 2].set(es.yaws[:, experts.GRASP])
+    phases = {}
+    for lead in (0.0, 0.03):
+        s = state.replace(
+            info=state.info.replace(tcp_pos=hover), target_pos=hover.at[:, 0].add(lead), target_euler=euler
+        )
+        phases[lead] = np.asarray(act(keys, tid, s, es)[1].phase).tolist()
+    assert phases[0.0] == [1, 1], phases  # caught up: both leave the hover
+    assert phases[0.03] == [0, 1], phases  # the shelf grasp waits, the table one does not

@@ -83,8 +83,9 @@ DEMO_EXEC_NOISE = 0.15
 
 
 def _tiny() -> Preset:
-    # About 8 minutes on a 2-core CPU from a cold compilation cache (docs/results.md). Subtasks get
-    # 120 steps, about what the expert needs, so success is possible, if rare for so small a policy.
+    # About 8 minutes on a 2-core CPU with a warm compilation cache, 21 from an empty one (session
+    # 11, docs/results.md). Subtasks get 120 steps, about what the expert needs, so success is
+    # possible, if rare for so small a policy.
     m = models.ModelConfig.tiny()
     return Preset(
         demo_episodes=96,

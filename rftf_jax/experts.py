@@ -302,6 +302,9 @@ PROGRAMS: dict[str, list] = {
     ],
 }
 PROGRAM_NAMES = tuple(PROGRAMS)
+# `ExpertState.settle_hover` settles waypoint 0 of these programs: it must be their block hover.
+assert all(PROGRAMS[p][0] == _GRASP_BLOCK[0] for p in SHELF_SETTLE_PROGRAMS)
+_SHELF_SETTLE_IDS = np.array([PROGRAM_NAMES.index(p) for p in SHELF_SETTLE_PROGRAMS], np.int32)
 N_WAYPOINTS = max(len(p) for p in PROGRAMS.values())
 
 
@@ -581,8 +584,7 @@ def expert_init(
     back = jnp.where(near_switch, jnp.array([0.0, SWITCH_LEAVE_DY, 0.0]), jnp.array([0.0, 0.0, HOVER]))
     leave = tcp0 + back
     uses_lift = program == PROGRAM_NAMES.index("place")
-    grasp_first = jnp.isin(program, jnp.array([PROGRAM_NAMES.index(p) for p in SHELF_SETTLE_PROGRAMS]))
-    settle_hover = grasp_first & c[block, SLIDER] & ~held[block]
+    settle_hover = jnp.isin(program, _SHELF_SETTLE_IDS) & c[block, SLIDER] & ~held[block]
     phase0 = jnp.where(uses_lift & held[block] & (kind != K_UNSTACK), CARRY_PHASE, 0)
     return ExpertState(
         program=program.astype(jnp.int32),

@@ -291,7 +291,7 @@ def test_a_grasp_from_the_shelf_waits_for_the_arm(fns):
     es = init(keys, tid, state)
     assert np.asarray(es.settle_hover).tolist() == [True, False]
     # Put the tcp on the hover goal with the grasp yaw reached, the target either on it or 3 cm ahead.
-    block = np.asarray(state.info.block_pos)[np.arange(2), np.asarray(es.block)]
+    block = np.asarray(state.info.block_pos)[np.arange(len(tasks)), np.asarray(es.block)]
     hover = jnp.asarray(block + np.array([0.0, 0.0, experts.BLOCK_HOVER]), jnp.float32)
     euler = state.target_euler.at[:, 1].set(0.0).at[:, 2].set(es.yaws[:, experts.GRASP])
     phases = {}

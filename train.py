@@ -17,6 +17,7 @@ under results/<preset>/: demos/ABC, bc, value.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -63,6 +64,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--process-id", type=int, default=None, help="multi-host: this process's index")
     parser.add_argument(
         "--until", default=None, help="all: stop after this step (see results/<preset>/stages)"
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="all: processes running independent steps at once (default: 2 on a CPU with 2+ cores, else 1)",
     )
     args = parser.parse_args(argv)
     from rftf_jax import jaxcache, parallel
@@ -111,11 +118,19 @@ def main(argv: list[str] | None = None) -> int:
 def _all(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from rftf_jax import pipeline
 
+    workers = args.workers
+    if workers is None:
+        # MJX Warp's step keeps one CPU core busy (docs/results.md): a second worker takes another
+        import jax
+
+        cpu = jax.default_backend() == "cpu" and args.mesh is None
+        workers = min(2, os.cpu_count() or 1) if cpu else 1
     try:
         pipeline.run(
-            args.preset, out=args.out, seed=args.seed, impl=args.impl, until=args.until, mesh=args.mesh
-        )
-    except (pipeline.StageConfigError, ValueError) as err:
+            args.preset, out=args.out, seed=args.seed, impl=args.impl, until=args.until, mesh=args.mesh,
+            workers=workers,
+        )  # fmt: skip
+    except (pipeline.StageConfigError, pipeline.WorkerError, ValueError) as err:
         parser.error(str(err))
     return 0
 

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from rftf_jax import checkpoint, data, distributions, models
+from rftf_jax import checkpoint, data, distributions, models, parallel
 from rftf_jax.tasks import instructions
 
 
@@ -157,7 +157,8 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
         gripper_lookahead=cfg.gripper_lookahead,
     )  # fmt: skip
     step_fn = make_train_step(cfg, tx, table)
-    params, opt_state = state.params, state.opt_state
+    # committed, as the step returns them: else the step compiles twice (`parallel.replicate`)
+    params, opt_state = parallel.replicate((state.params, state.opt_state), None)
     metrics = {}
     log = out_dir.parent / f"{out_dir.name}.metrics.jsonl"
     checkpoint.trim_log(log, "step", start)

@@ -169,17 +169,13 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
             env=new_env, policy=policy, index=index, start_info=start_info, steps=steps, done=done
         )
 
+    # One start program for every call: per-chain keys [N, 2] (one key is split outside), lengths and
+    # phrasings always given; each variant compiled anew (17-22 s on the 2-core CPU).
     @jax.jit
-    def begin_with(params, key, scene_ids, codes, tasks, lengths, phrasings):
+    def begin(params, keys, scene_ids, codes, tasks, lengths, phrasings):
         env.check_batch(scene_ids.shape[0])
-        keys = key if key.ndim == 2 else jax.random.split(key, scene_ids.shape[0])
         fn = jax.vmap(start, in_axes=(None, 0, 0, 0, 0, 0, 0))
         return fn(params, keys, scene_ids, codes, tasks, lengths, phrasings)
-
-    @jax.jit
-    def begin(params, key, scene_ids, codes, tasks):
-        full = jnp.full(scene_ids.shape, CHAIN_LENGTH, jnp.int32)
-        return begin_with(params, key, scene_ids, codes, tasks, full, jnp.full(tasks.shape, -1, jnp.int32))
 
     @functools.partial(jax.jit, donate_argnums=1)
     def chunk(params, cs: ChainState, key) -> ChainState:
@@ -202,24 +198,22 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
         with_state: return the final ChainState [N] instead (a chain that failed is frozen in the
         state it failed in, its policy carry included)."""
         key = jnp.asarray(key)
-        if key.ndim == 2:  # `begin_with` takes per-chain keys as they are
-            k0, key = key, jax.random.fold_in(key[0], 1)
+        if key.ndim == 2:  # per-chain keys as they are
+            keys, key = key, jax.random.fold_in(key[0], 1)
         else:
             k0, key = jax.random.split(key)
-        if lengths is None and phrasings is None:
-            cs = begin(params, k0, scene_ids, codes, tasks)
-        else:
-            lengths = jnp.full(scene_ids.shape, CHAIN_LENGTH, jnp.int32) if lengths is None else lengths
-            phrasings = jnp.full(tasks.shape, -1, jnp.int32) if phrasings is None else phrasings
-            cs = begin_with(
-                params,
-                k0,
-                scene_ids,
-                codes,
-                tasks,
-                jnp.asarray(lengths, jnp.int32),
-                jnp.asarray(phrasings, jnp.int32),
-            )
+            keys = jax.random.split(k0, scene_ids.shape[0])
+        lengths = jnp.full(scene_ids.shape, CHAIN_LENGTH, jnp.int32) if lengths is None else lengths
+        phrasings = jnp.full(tasks.shape, -1, jnp.int32) if phrasings is None else phrasings
+        cs = begin(
+            params,
+            keys,
+            scene_ids,
+            codes,
+            tasks,
+            jnp.asarray(lengths, jnp.int32),
+            jnp.asarray(phrasings, jnp.int32),
+        )
         t0 = time.perf_counter()
         chunks = int(jnp.max(cs.length))  # one chunk of max_steps per subtask of the longest chain
         for n in range(chunks):

@@ -127,6 +127,12 @@ DRAG_SPEED = 0.25
 TILT = 0.8
 TILT_FROM_X = 0.36
 SWITCH_TILT_FROM_X = 0.15  # the switch_down handle's x beyond which the hand leans
+# A block on the shelf farther than SHELF_LEAN_FROM (m, in the plane) from the arm's base (scenes/panda.xml)
+# lies beyond a vertical hand's reach at the shelf's height (B, C: the tcp stopped 4 cm short): the grasp
+# leans the hand by SHELF_TILT rad about its finger axis, fingertips towards the block.
+ROBOT_BASE_XY = (-0.34, -0.46)
+SHELF_LEAN_FROM = 0.74
+SHELF_TILT = 0.6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +150,7 @@ class ExpertConfig:
       servo_gain: proportional gain of the position servo (`servo_action`'s `gain`): full speed until
         0.02 / gain m from the goal, then a geometric approach. Gain 1 (reach the goal in one step)
         makes the arm chatter by 2 cm near the edge of its reach (x > 0.25 on the table); 0.4 settles.
+      shelf_lean: lean the hand for a block on the shelf beyond SHELF_LEAN_FROM (off: vertical).
       env_config: the env's EnvConfig (action scales).
     """
 
@@ -153,6 +160,7 @@ class ExpertConfig:
     slider_side: str = "free"
     push_style: str = "drag"
     servo_gain: float = 0.4
+    shelf_lean: bool = True
     env_config: EnvConfig = EnvConfig()
 
 
@@ -572,6 +580,14 @@ def expert_init(
     # left (B, C) leaning made it worse.
     far_switch = (program == PROGRAM_NAMES.index("switch_down")) & (handle0[0] > SWITCH_TILT_FROM_X)
     pitch = jnp.where(far_switch, -TILT * jnp.sign(jnp.sin(yaw_fixture)), pitch).astype(jnp.float32)
+    uses_lift = program == PROGRAM_NAMES.index("place")
+    settle_hover = jnp.isin(program, _SHELF_SETTLE_IDS) & c[block, SLIDER] & ~held[block]
+    # A far block on the shelf: lean the fingertips along the base-to-block direction d, as far as the
+    # grasp yaw allows (the lean moves them along (cos yaw, sin yaw); its sign picks the way along d).
+    reach = b_pos[:2] - jnp.asarray(ROBOT_BASE_XY)
+    lean_dir = jnp.stack([jnp.cos(yaw_grasp), jnp.sin(yaw_grasp)]) @ reach
+    far_shelf = settle_hover & (jnp.linalg.norm(reach) > SHELF_LEAN_FROM) & (config.shelf_lean)
+    pitch = jnp.where(far_shelf, -SHELF_TILT * jnp.sign(lean_dir), pitch).astype(jnp.float32)
     refs = jnp.stack([tcp0, b_pos, b_pos, goal_a, goal_b, handle0])
     yaws = jnp.stack([yaw0, yaw_grasp, yaw_place, yaw_fixture])
     k_wait, k_goal = jax.random.split(key)
@@ -583,8 +599,6 @@ def expert_init(
     near_switch = jnp.linalg.norm(tcp0[:2] - lay[3, :2]) < 0.08
     back = jnp.where(near_switch, jnp.array([0.0, SWITCH_LEAVE_DY, 0.0]), jnp.array([0.0, 0.0, HOVER]))
     leave = tcp0 + back
-    uses_lift = program == PROGRAM_NAMES.index("place")
-    settle_hover = jnp.isin(program, _SHELF_SETTLE_IDS) & c[block, SLIDER] & ~held[block]
     phase0 = jnp.where(uses_lift & held[block] & (kind != K_UNSTACK), CARRY_PHASE, 0)
     return ExpertState(
         program=program.astype(jnp.int32),

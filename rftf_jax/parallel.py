@@ -91,11 +91,14 @@ def check_batch(global_batch: int, mesh: Mesh | None, what: str = "num_envs") ->
 
 
 def replicate(tree: Any, mesh: Mesh | None) -> Any:
-    """Puts every leaf of `tree` whole on every device of the mesh (identity when mesh is None). On
-    several hosts every process must pass the same values."""
-    if mesh is None:
-        return tree
-    return jax.device_put(tree, replicated(mesh))
+    """Puts every leaf of `tree` whole on every device of the mesh, or (mesh None) commits it to the
+    first local device. On several hosts every process must pass the same values.
+
+    Committing matters without a mesh too: jit keys its compilations on whether the arguments are
+    committed, so a fresh state of uncommitted leaves (`jnp.zeros`, optax's `init`) and the committed
+    state a step returns compiled the step twice (the tiny fine-tuning iteration: 27 s, then 32 s
+    more, on the 2-core CPU)."""
+    return jax.device_put(tree, jax.local_devices()[0] if mesh is None else replicated(mesh))
 
 
 def shard_batch(tree: Any, mesh: Mesh | None) -> Any:

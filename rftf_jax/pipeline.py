@@ -10,11 +10,17 @@ Every step writes a stamp `stages/<step>.json` holding a hash of its config and 
 A rerun skips a step whose stamp matches (and says so); the checkpointed steps (bc, value, ppo) resume
 from their last checkpoint when interrupted; a step whose config changed stops with an error naming
 the stamp, rather than silently mixing results of two configs.
+
+`workers=2` (the command line's default on a CPU) runs independent steps in a second process, which
+`run` starts: MJX Warp's step keeps one CPU core busy, and threads of one process do not overlap. The
+workers share nothing but the stamps: a step waits for another worker's step only when it depends on
+it, and worker 0 writes the summary.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -83,9 +89,9 @@ DEMO_EXEC_NOISE = 0.15
 
 
 def _tiny() -> Preset:
-    # About 8 minutes on a 2-core CPU with a warm compilation cache, 21 from an empty one (session
-    # 11, docs/results.md). Subtasks get 120 steps, about what the expert needs, so success is
-    # possible, if rare for so small a policy.
+    # About 14 minutes on a 2-core CPU from an empty compilation cache with two workers, 19 with one
+    # (session 12, docs/results.md). Subtasks get 120 steps, about what the expert needs, so success
+    # is possible, if rare for so small a policy.
     m = models.ModelConfig.tiny()
     return Preset(
         demo_episodes=96,
@@ -185,22 +191,61 @@ def _write_json(path: Path, obj: Any) -> None:
     checkpoint.write_json(path, _jsonable(obj))
 
 
+class WorkerError(RuntimeError):
+    """Another worker process of the pipeline stopped before a step this one waits for."""
+
+
 class Runner:
     """Runs named steps once per config: `step(name, config, fn, deps)` returns fn()'s JSON result,
-    or the stamped result when the step already ran with the same config and inputs."""
+    or the stamped result when the step already ran with the same config and inputs.
 
-    def __init__(self, root: Path, progress: bool = True, until: str | None = None):
+    With several workers (processes walking the same protocol, `run(..., workers=N)`), `owner(name)`
+    says which one runs a step. Another worker's step returns None at once and is waited for (its
+    stamp, with the hash this worker expects) only when a step here depends on it, or by `collect`.
+    peers: the other workers' `subprocess.Popen`s (worker 0), whose exit while a stamp is awaited
+    raises WorkerError; a worker > 0 stops waiting when worker 0, its parent, is gone.
+    """
+
+    POLL_S = 0.5
+
+    def __init__(
+        self,
+        root: Path,
+        progress: bool = True,
+        until: str | None = None,
+        worker: int = 0,
+        owner: Callable[[str], int] | None = None,
+        peers: dict[int, Any] | None = None,
+    ):
         self.root = Path(root)
         self.progress = progress
         self.until = until
+        self.worker = worker
+        self.owner = owner or (lambda name: 0)
+        self.peers = peers or {}
+        self.parent = os.getppid()
+        self.t_start = time.time()
         self.hashes: dict[str, str] = {}
         self.results: dict[str, Any] = {}
         self.wall: dict[str, float] = {}
         self.skipped: list[str] = []
+        self.pending: dict[str, tuple[Any, tuple[str, ...]]] = {}
+
+    def _stamp(self, name: str) -> Path:
+        return self.root / "stages" / f"{name}.json"
 
     def step(self, name: str, config: Any, fn: Callable[[], Any], deps: tuple[str, ...] = ()) -> Any:
+        self.poll()
+        if self.owner(name) != self.worker:
+            self.pending[name] = (config, deps)
+            if name == self.until:
+                self.resolve(name)
+                raise _Stop(name)
+            return None
+        for d in deps:
+            self.resolve(d)
         h = _digest({"config": config, "inputs": {d: self.hashes[d] for d in deps}})
-        stamp = self.root / "stages" / f"{name}.json"
+        stamp = self._stamp(name)
         if stamp.exists():
             saved = json.loads(stamp.read_text())
             if saved["hash"] != h:
@@ -228,6 +273,58 @@ class Runner:
         if name == self.until:
             raise _Stop(name)
         return result
+
+    def _take(self, name: str, block: bool) -> bool:
+        """Takes another worker's finished step `name` in (its hash, result, wall-clock); waits for it
+        when `block`. False when not blocking and it is not there yet."""
+        if name in self.hashes:
+            return True
+        config, deps = self.pending[name]
+        if not all(self._take(d, block) for d in deps):
+            return False
+        h = _digest({"config": config, "inputs": {d: self.hashes[d] for d in deps}})
+        stamp = self._stamp(name)
+        while True:
+            saved = json.loads(stamp.read_text()) if stamp.exists() else None
+            if saved is not None and saved["hash"] == h:  # a stamp of another config is waited out
+                break
+            if not block:
+                return False
+            self._check_peers(name)
+            time.sleep(self.POLL_S)
+        self.hashes[name], self.results[name], self.wall[name] = h, saved["result"], saved["wall_s"]
+        before = stamp.stat().st_mtime < self.t_start
+        if before:
+            self.skipped.append(name)
+        if self.progress:
+            how = "done before with this config" if before else f"finished in {saved['wall_s']:.0f} s"
+            print(f"[{name}] {how} (worker {self.owner(name)})", flush=True)
+        return True
+
+    def resolve(self, name: str) -> None:
+        """Waits for step `name` (run here, or by another worker) and takes its result in."""
+        self._take(name, block=True)
+
+    def poll(self) -> None:
+        """Takes in, without waiting, the other workers' steps that have finished."""
+        for name in list(self.pending):
+            self._take(name, block=False)
+
+    def collect(self) -> None:
+        """Waits for every step of the other workers seen so far."""
+        for name in list(self.pending):
+            self.resolve(name)
+
+    def _check_peers(self, waiting_for: str) -> None:
+        for w, proc in self.peers.items():
+            code = proc.poll()
+            if code is not None:
+                raise WorkerError(
+                    f"worker {w} stopped (exit code {code}) before step {waiting_for!r} finished; see "
+                    f"{self.root / f'worker{w}.log'}"
+                )
+        if self.worker > 0 and os.getppid() != self.parent:
+            raise WorkerError(f"worker 0 is gone; worker {self.worker} stops")
 
 
 def _read_jsonl(path: Path) -> list[dict]:
@@ -265,6 +362,8 @@ def run(
     preset: Preset | None = None,
     until: str | None = None,
     mesh=None,
+    workers: int = 1,
+    worker: int = 0,
 ) -> dict:
     """Runs (or continues) the whole protocol; returns the summary dict (also written to
     `<out>/summary.json` and `<out>/summary.md`).
@@ -278,21 +377,98 @@ def run(
       mesh: fine-tune data-parallel over this `parallel.make_mesh` mesh (None: one device).
       until: stop after this step (e.g. "value-check"), to split a run over several sessions; the
         rerun skips what is done.
+      workers: processes that run independent steps at once (`step_owner`); this one is worker 0,
+        starts the others and writes the summary. On a CPU the MJX Warp step keeps one core busy
+        (threads of one process do not overlap), so two workers use a 2-core machine; on a GPU keep
+        one (each process would take the device's memory).
+      worker: this process's index (the started workers pass theirs).
     """
     preset = preset if preset is not None else get_preset(preset_name, seed)
     if until is not None and until not in step_names(preset):
         names = ", ".join(step_names(preset))
         raise ValueError(f"unknown step {until!r} for --until; the steps are: {names}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if workers > 1 and mesh is not None:
+        raise ValueError(
+            "workers > 1 runs steps in separate processes, each on one device: use one of the two"
+        )
     root = Path(out) if out is not None else Path("results") / preset_name
     root.mkdir(parents=True, exist_ok=True)
-    _write_json(root / "preset.json", {"preset": preset_name, "seed": seed, **dataclasses.asdict(preset)})
-    r = Runner(root, progress, until)
+    peers = {}
+    if worker == 0:
+        _write_json(root / "preset.json", {"preset": preset_name, "seed": seed, **dataclasses.asdict(preset)})
+        if workers > 1:
+            peers = _start_workers(root, workers, preset_name, preset, seed, impl, until)
+    owner = functools.partial(step_owner, workers=workers)
+    r = Runner(root, progress, until, worker=worker, owner=owner, peers=peers)
     try:
         return _protocol(preset, preset_name, root, r, seed, impl, progress, mesh)
     except _Stop as stop:
         if progress:
             print(f"stopped after step {stop} (--until); run the same command again without it to go on")
         return {"stopped_after": str(stop), "wall_s": r.wall}
+    finally:
+        for proc in peers.values():
+            if proc.poll() is None:
+                proc.terminate()
+            proc.wait()
+
+
+def step_owner(name: str, workers: int) -> int:
+    """The worker that runs step `name` when the protocol runs in `workers` processes: the base policy's
+    evaluations (single-task and chains) on the last worker, the fine-tuning runs dealt out in turn,
+    each with its chain evaluation, and the rest (demonstrations in ABC, BC, the value model, the
+    fine-tuned policies' single-task evaluations) on worker 0; demos-D on worker 1. With 2 workers on
+    the tiny preset, worker 1 compiles the evaluator while worker 0 compiles the fine-tuning iteration,
+    and each later finds the other's program in the compilation cache (docs/results.md)."""
+    if workers == 1:
+        return 0
+    for i, (scenes, reward) in enumerate(PPO_RUNS):
+        run_name = f"ppo-{scenes}-{reward}"
+        if name in (run_name, f"eval-{run_name}"):
+            return i % workers
+    if name == "demos-D":
+        return 1
+    if name == "eval-base" or name.startswith("tasks-bc-"):
+        return workers - 1
+    return 0
+
+
+def _start_workers(root: Path, workers: int, preset_name, preset, seed, impl, until) -> dict:
+    """Starts workers 1..workers-1 (`python -m rftf_jax.pipeline <spec>`), each logging to
+    `<root>/worker<w>.log`."""
+    import pickle
+    import subprocess
+    import sys
+
+    spec = root / "stages" / "workers.pkl"
+    spec.parent.mkdir(parents=True, exist_ok=True)
+    args = dict(preset_name=preset_name, preset=preset, seed=seed, impl=impl, until=until, workers=workers)
+    spec.write_bytes(pickle.dumps(args))
+    peers = {}
+    for w in range(1, workers):
+        with open(root / f"worker{w}.log", "w") as log:
+            cmd = [sys.executable, "-m", "rftf_jax.pipeline", str(spec), str(w)]
+            peers[w] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    return peers
+
+
+def _worker_main(spec: str, worker: str) -> int:
+    import pickle
+
+    from rftf_jax import jaxcache, pipeline  # this file runs as __main__: use the module's own classes
+
+    jaxcache.enable()
+    args = pickle.loads(Path(spec).read_bytes())
+    pipeline.run(out=Path(spec).parent.parent, worker=int(worker), **args)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(_worker_main(*sys.argv[1:]))
 
 
 def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int, impl, progress: bool, mesh):
@@ -518,6 +694,13 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         for name, path in ppo_paths.items():
             tasks[f"{name}-D"] = single_task(f"tasks-{name}-D", path, EVAL_SCENE, "eval", (name,))
 
+    if r.worker > 0:  # worker 0 writes the summary
+        return {"worker": r.worker, "wall_s": r.wall}
+    r.collect()
+    # the other workers' steps returned None above: their results come from their stamps
+    evals = {k: r.results[f"eval-{k}"] for k in evals}
+    tasks = {k: r.results[f"tasks-{k}"] for k in tasks}
+    r.wall = {k: r.wall[k] for k in step_names(preset) if k in r.wall}
     summary = _summary(preset_name, preset, r, root, evals, tasks, ppo_paths, time.perf_counter() - t_start)
     try:
         from rftf_jax import plots

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rftf_jax import checkpoint, data, models, value
+from rftf_jax import checkpoint, data, models, parallel, value
 from rftf_jax.tasks import instructions
 
 
@@ -195,7 +195,8 @@ def train_value(
         batch_size=cfg.windows,
         with_actions=False,
     )
-    params, opt_state = state.params, state.opt_state
+    # committed, as the step returns them: else the step compiles twice (`parallel.replicate`)
+    params, opt_state = parallel.replicate((state.params, state.opt_state), None)
     train_log, val_log = (out_dir.parent / f"{out_dir.name}.{k}.jsonl" for k in ("train", "metrics"))
     for log in (train_log, val_log):
         checkpoint.trim_log(log, "step", start)

@@ -274,13 +274,9 @@ def test_rotations_at_the_edge_of_the_reach(fns):
         assert ever.all(), (seed, dict(zip(tasks, ever.tolist(), strict=True)))
 
 
-def test_a_grasp_from_the_shelf_waits_for_the_arm(fns):
-    """A block on the cabinet's shelf is approached with the target ~5 cm ahead of the arm; its hover
-    is left only once the arm has caught up with the target (lag < SETTLE_TOL), as for rotations; a
-    table block's lift keeps the plain hover. (In scene C the unsettled hover overshot by 3 cm and the
-    descent swept the block along the shelf: 5 of 18 traced lifts; docs/experts.md, session 11.)"""
-    reset, step, init, act, rules, placing = fns
-    tasks = ["lift_pink_block_slider", "lift_red_block_table"]
+def _settled_starts(fns, tasks):
+    """(task ids [B], keys [B], states [B]) in scene D after 3 resting steps (the blocks' contacts set)."""
+    reset, step = fns[:2]
     tid = jnp.asarray([symbolic.TASK_NAMES.index(t) for t in tasks], jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(2), len(tasks))
     codes = jnp.asarray(np.stack([init_codes(t) for t in tasks]))
@@ -288,6 +284,17 @@ def test_a_grasp_from_the_shelf_waits_for_the_arm(fns):
     rest = jnp.zeros((len(tasks), 7)).at[:, 6].set(1.0)
     for _ in range(3):
         state = step(state, rest)
+    return tid, keys, state
+
+
+def test_a_grasp_from_the_shelf_waits_for_the_arm(fns):
+    """A block on the cabinet's shelf is approached with the target ~5 cm ahead of the arm; its hover
+    is left only once the arm has caught up with the target (lag < SETTLE_TOL), as for rotations; a
+    table block's lift keeps the plain hover. (In scene C the unsettled hover overshot by 3 cm and the
+    descent swept the block along the shelf: 5 of 18 traced lifts; docs/experts.md, session 11.)"""
+    reset, step, init, act, rules, placing = fns
+    tasks = ["lift_pink_block_slider", "lift_red_block_table"]
+    tid, keys, state = _settled_starts(fns, tasks)
     es = init(keys, tid, state)
     assert np.asarray(es.settle_hover).tolist() == [True, False]
     # Put the tcp on the hover goal with the grasp yaw reached, the target either on it or 3 cm ahead.
@@ -302,3 +309,30 @@ def test_a_grasp_from_the_shelf_waits_for_the_arm(fns):
         phases[lead] = np.asarray(act(keys, tid, s, es)[1].phase).tolist()
     assert phases[0.0] == [1, 1], phases  # caught up: both leave the hover
     assert phases[0.03] == [0, 1], phases  # the shelf grasp waits, the table one does not
+
+
+def test_a_far_block_on_the_shelf_leans_the_hand_towards_it(fns):
+    """Beyond SHELF_LEAN_FROM from the arm's base a vertical hand does not reach a block on the shelf
+    (scenes B, C: the tcp stopped 4 cm short, docs/experts.md): the grasp leans the hand about its
+    finger axis so that the fingertips point away from the base. The same block moved along the shelf
+    (its contacts unchanged) leans only when far, and a table block never."""
+    reset, step, init, act, rules, placing = fns
+    tasks = ["lift_pink_block_slider"] * 3 + ["lift_red_block_table"]
+    tid, keys, state = _settled_starts(fns, tasks)
+    pos = np.asarray(state.info.block_pos).copy()  # [4, 3 blocks, 3]
+    base = np.asarray(experts.ROBOT_BASE_XY)
+    # env 0 as reset; env 1 at (0.26, 0.10), B's and C's failing spot; env 2 as far to the left
+    for i, x in ((1, 0.26), (2, -0.95)):
+        pos[i, 2, :2] = (x, 0.10)
+    state = state.replace(info=state.info.replace(block_pos=jnp.asarray(pos)))
+    es = init(keys, tid, state)
+    reach = np.linalg.norm(pos[np.arange(4), np.asarray(es.block), :2] - base, axis=-1)
+    pitch = np.asarray(es.pitch)
+    assert reach[0] < experts.SHELF_LEAN_FROM < min(reach[1], reach[2]), reach
+    assert pitch[0] == 0.0 and pitch[3] == 0.0, pitch
+    np.testing.assert_allclose(np.abs(pitch[1:3]), experts.SHELF_TILT)
+    # the tool's z axis (wrist to fingertips) gets the horizontal part -sin(pitch) (cos yaw, sin yaw)
+    yaw = np.asarray(es.yaws[:, experts.GRASP])
+    lean = -np.sin(pitch)[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    away = pos[np.arange(4), np.asarray(es.block), :2] - base
+    assert (np.sum(lean[1:3] * away[1:3], -1) > 0).all(), (lean, away)

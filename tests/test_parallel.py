@@ -54,9 +54,21 @@ def test_train_iteration_rejects_a_batch_the_mesh_does_not_divide():
 
 def test_no_mesh_is_the_single_device_code():
     tree = {"a": jnp.arange(4.0), "b": jnp.ones((4, 2))}
-    assert parallel.replicate(tree, None) is tree
     assert parallel.shard_batch(tree, None) is tree
     assert parallel.constrain(tree, None) is tree
+
+
+def test_a_replicated_state_and_a_step_s_output_share_one_compilation():
+    # a fresh state's leaves are uncommitted, a jitted step's outputs committed: without replicate's
+    # commit the second call compiles again
+    step = jax.jit(lambda t: jax.tree.map(lambda x: x + 1, t))
+    state = parallel.replicate({"a": jnp.zeros(3), "n": jnp.int32(0)}, None)
+    state = step(step(state))
+    assert step._cache_size() == 1
+    np.testing.assert_array_equal(np.asarray(state["a"]), np.full(3, 2.0))
+    fresh = {"a": jnp.zeros(3), "n": jnp.int32(0)}
+    step(step(fresh))
+    assert step._cache_size() == 2  # the check can fail: uncommitted leaves do compile again
 
 
 def test_placement_on_a_mesh():

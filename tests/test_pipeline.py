@@ -1,6 +1,7 @@
 """The protocol driver: steps run once per config, reruns skip, changed configs stop loudly."""
 
 import json
+import threading
 
 import numpy as np
 import pytest
@@ -44,6 +45,64 @@ def test_a_changed_config_or_input_stops_with_the_stamp_named(tmp_path):
     r3.step("a", {"n": 3}, lambda: 1)
     with pytest.raises(pipeline.StageConfigError, match="b.json"):
         r3.step("b", {}, lambda: 2, deps=("a",))
+
+
+class _Exited:
+    """A stand-in for a worker's Popen that has exited with `code`."""
+
+    def __init__(self, code):
+        self.code = code
+
+    def poll(self):
+        return self.code
+
+
+def test_two_workers_share_steps_through_their_stamps(tmp_path):
+    owner = {"a": 0, "b": 1, "c": 0}.__getitem__
+    ran = []
+
+    def walk(worker, out):
+        r = pipeline.Runner(tmp_path, progress=False, worker=worker, owner=owner)
+        out["a"] = r.step("a", {"n": 1}, lambda: ran.append("a") or {"a": 1})
+        out["b"] = r.step("b", {"n": 2}, lambda: ran.append("b") or {"b": 2}, deps=("a",))
+        out["c"] = r.step(
+            "c", {"n": 3}, lambda: ran.append("c") or {"c": r.results["b"]["b"] + 1}, deps=("b",)
+        )
+        r.collect()
+        out["runner"] = r
+
+    w1 = {}
+    thread = threading.Thread(target=walk, args=(1, w1))
+    thread.start()
+    w0 = {}
+    walk(0, w0)
+    thread.join(timeout=30)
+    assert sorted(ran) == ["a", "b", "c"]  # each step ran once, in its own worker
+    assert w0["b"] is None and w0["c"] == {"c": 3}  # b came from worker 1's stamp
+    assert w1["a"] is None and w1["b"] == {"b": 2}
+    r0, r1 = w0["runner"], w1["runner"]
+    assert r0.results == r1.results and r0.hashes == r1.hashes
+
+
+def test_a_worker_that_stops_is_reported_and_a_stale_stamp_is_not_taken(tmp_path):
+    owner = {"a": 0, "b": 1}.__getitem__
+    # a stamp of b from another config: worker 0 must not read it as this run's b
+    pipeline.Runner(tmp_path, progress=False).step("b", {"n": "old"}, lambda: 0)
+    r = pipeline.Runner(tmp_path, progress=False, owner=owner, peers={1: _Exited(3)})
+    r.step("a", {"n": 1}, lambda: 1)
+    assert r.step("b", {"n": 2}, lambda: pytest.fail("worker 0 ran b"), deps=("a",)) is None
+    with pytest.raises(pipeline.WorkerError, match=r"worker 1 stopped \(exit code 3\).*worker1.log"):
+        r.collect()
+
+
+def test_step_owners():
+    names = pipeline.step_names(pipeline.get_preset("tiny"))
+    assert {pipeline.step_owner(n, 1) for n in names} == {0}
+    two = {n: pipeline.step_owner(n, 2) for n in names}
+    assert two["demos-ABC"] == two["bc"] == two["value"] == 0 and two["demos-D"] == 1
+    assert two["ppo-ABC-sparse"] == two["eval-ppo-ABC-sparse"] == two["eval-base"] == 1
+    assert two["ppo-D-dense"] == two["eval-ppo-D-dense"] == two["tasks-ppo-ABC-sparse-D"] == 0
+    assert 8 <= sum(two.values()) <= 10  # about half the steps
 
 
 def test_presets():
@@ -129,7 +188,9 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     """The pipeline's core at the smallest size: every step runs, the summary holds the paper's tables,
     and running the same command again redoes nothing."""
     out = tmp_path / "micro"
-    s = pipeline.run("micro", out=out, preset=micro_preset(), progress=False)
+    # two workers (the CLI's default on a CPU): worker 1 is a second process, started by this one
+    s = pipeline.run("micro", out=out, preset=micro_preset(), progress=False, workers=2)
+    assert (out / "worker1.log").exists()
     assert not s["skipped"]
     assert list(s["wall_s"]) == pipeline.step_names(micro_preset())  # every step, in order
     for name in ["base"] + [f"ppo-{a}-{b}" for a, b in pipeline.PPO_RUNS]:

@@ -319,9 +319,12 @@ class Runner:
         for w, proc in self.peers.items():
             code = proc.poll()
             if code is not None:
+                log = self.root / f"worker{w}.log"
+                lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
+                last = f": {lines[-1]}" if lines else ""  # an error's own message is its last line
                 raise WorkerError(
                     f"worker {w} stopped (exit code {code}) before step {waiting_for!r} finished; see "
-                    f"{self.root / f'worker{w}.log'}"
+                    f"{log}{last}"
                 )
         if self.worker > 0 and os.getppid() != self.parent:
             raise WorkerError(f"worker 0 is gone; worker {self.worker} stops")

@@ -91,7 +91,8 @@ def test_a_worker_that_stops_is_reported_and_a_stale_stamp_is_not_taken(tmp_path
     r = pipeline.Runner(tmp_path, progress=False, owner=owner, peers={1: _Exited(3)})
     r.step("a", {"n": 1}, lambda: 1)
     assert r.step("b", {"n": 2}, lambda: pytest.fail("worker 0 ran b"), deps=("a",)) is None
-    with pytest.raises(pipeline.WorkerError, match=r"worker 1 stopped \(exit code 3\).*worker1.log"):
+    (tmp_path / "worker1.log").write_text("[b] running\nStageConfigError: stages/x.json was made with ...\n")
+    with pytest.raises(pipeline.WorkerError, match=r"worker 1 stopped \(exit code 3\).*worker1.log: Stage"):
         r.collect()
 
 

@@ -580,13 +580,12 @@ def expert_init(
     # left (B, C) leaning made it worse.
     far_switch = (program == PROGRAM_NAMES.index("switch_down")) & (handle0[0] > SWITCH_TILT_FROM_X)
     pitch = jnp.where(far_switch, -TILT * jnp.sign(jnp.sin(yaw_fixture)), pitch).astype(jnp.float32)
-    uses_lift = program == PROGRAM_NAMES.index("place")
     settle_hover = jnp.isin(program, _SHELF_SETTLE_IDS) & c[block, SLIDER] & ~held[block]
     # A far block on the shelf: lean the fingertips along the base-to-block direction d, as far as the
     # grasp yaw allows (the lean moves them along (cos yaw, sin yaw); its sign picks the way along d).
     reach = b_pos[:2] - jnp.asarray(ROBOT_BASE_XY)
     lean_dir = jnp.stack([jnp.cos(yaw_grasp), jnp.sin(yaw_grasp)]) @ reach
-    far_shelf = settle_hover & (jnp.linalg.norm(reach) > SHELF_LEAN_FROM) & (config.shelf_lean)
+    far_shelf = settle_hover & (jnp.linalg.norm(reach) > SHELF_LEAN_FROM) & config.shelf_lean
     pitch = jnp.where(far_shelf, -SHELF_TILT * jnp.sign(lean_dir), pitch).astype(jnp.float32)
     refs = jnp.stack([tcp0, b_pos, b_pos, goal_a, goal_b, handle0])
     yaws = jnp.stack([yaw0, yaw_grasp, yaw_place, yaw_fixture])
@@ -599,6 +598,7 @@ def expert_init(
     near_switch = jnp.linalg.norm(tcp0[:2] - lay[3, :2]) < 0.08
     back = jnp.where(near_switch, jnp.array([0.0, SWITCH_LEAVE_DY, 0.0]), jnp.array([0.0, 0.0, HOVER]))
     leave = tcp0 + back
+    uses_lift = program == PROGRAM_NAMES.index("place")
     phase0 = jnp.where(uses_lift & held[block] & (kind != K_UNSTACK), CARRY_PHASE, 0)
     return ExpertState(
         program=program.astype(jnp.int32),

@@ -234,6 +234,10 @@ class Runner:
     def _stamp(self, name: str) -> Path:
         return self.root / "stages" / f"{name}.json"
 
+    def _hash(self, config: Any, deps: tuple[str, ...]) -> str:
+        """A step's identity: its config and its inputs' hashes (all of them known by now)."""
+        return _digest({"config": config, "inputs": {d: self.hashes[d] for d in deps}})
+
     def step(self, name: str, config: Any, fn: Callable[[], Any], deps: tuple[str, ...] = ()) -> Any:
         self.poll()
         if self.owner(name) != self.worker:
@@ -244,7 +248,7 @@ class Runner:
             return None
         for d in deps:
             self.resolve(d)
-        h = _digest({"config": config, "inputs": {d: self.hashes[d] for d in deps}})
+        h = self._hash(config, deps)
         stamp = self._stamp(name)
         if stamp.exists():
             saved = json.loads(stamp.read_text())
@@ -282,7 +286,7 @@ class Runner:
         config, deps = self.pending[name]
         if not all(self._take(d, block) for d in deps):
             return False
-        h = _digest({"config": config, "inputs": {d: self.hashes[d] for d in deps}})
+        h = self._hash(config, deps)
         stamp = self._stamp(name)
         while True:
             saved = json.loads(stamp.read_text()) if stamp.exists() else None
@@ -422,9 +426,10 @@ def step_owner(name: str, workers: int) -> int:
     """The worker that runs step `name` when the protocol runs in `workers` processes: the base policy's
     evaluations (single-task and chains) on the last worker, the fine-tuning runs dealt out in turn,
     each with its chain evaluation, and the rest (demonstrations in ABC, BC, the value model, the
-    fine-tuned policies' single-task evaluations) on worker 0; demos-D on worker 1. With 2 workers on
-    the tiny preset, worker 1 compiles the evaluator while worker 0 compiles the fine-tuning iteration,
-    and each later finds the other's program in the compilation cache (docs/results.md)."""
+    fine-tuned policies' single-task evaluations) on worker 0; demos-D on worker 1. With 2 workers the
+    tiny preset's work after BC splits about evenly (docs/results.md). Each worker compiles the
+    evaluator and the iteration for itself: MJX Warp's calls number themselves per process, so the
+    workers' programs differ in the compilation cache."""
     if workers == 1:
         return 0
     for i, (scenes, reward) in enumerate(PPO_RUNS):

@@ -45,8 +45,9 @@ Choices and differences from CALVIN's demonstrations:
   ends beyond a vertical hand's reach leans the hand about its finger axis (`TILT`). switch_down
   leans likewise when the switch is on the desk's right. The closed-finger side push ("side") needs the
   tcp beside the block, beyond the arm's reach for blocks at x > 0.3 in scenes C/D.
-- push_into_drawer drags too: the block is grasped, slid over the table's front edge to y = -0.31
-  above the open drawer (x kept in the drawer's width) and let go. With "side", closed pads push it
+- push_into_drawer drags too: the block is grasped, slid along x to the drawer's x, then over the
+  table's front edge to y = -0.31 above the open drawer (x kept in the drawer's width) and let go
+  (`into_drag`; one diagonal slide lost far blocks from the pads). With "side", closed pads push it
   from behind with the finger axis across the push (`push_into`); the block tends to slide off
   their narrow face sideways (docs/experts.md).
 - place_in_slider puts the block on the shelf side the door leaves free (`ExpertConfig.slider_side
@@ -151,6 +152,8 @@ class ExpertConfig:
         0.02 / gain m from the goal, then a geometric approach. Gain 1 (reach the goal in one step)
         makes the arm chatter by 2 cm near the edge of its reach (x > 0.25 on the table); 0.4 settles.
       shelf_lean: lean the hand for a block on the shelf beyond SHELF_LEAN_FROM (off: vertical).
+      into_legs: push_into_drawer's drag goes along x to the drawer's x, then over the table's edge
+        (off: one straight slide).
       env_config: the env's EnvConfig (action scales).
     """
 
@@ -161,6 +164,7 @@ class ExpertConfig:
     push_style: str = "drag"
     servo_gain: float = 0.4
     shelf_lean: bool = True
+    into_legs: bool = True
     env_config: EnvConfig = EnvConfig()
 
 
@@ -180,7 +184,7 @@ SETTLE_TOL = 0.01
 # ~5 cm ahead of the arm: a hover reached in passing overshot by 3 cm and the descent swept the block
 # along the shelf. Programs that begin with a block grasp settle their hover there (docs/experts.md,
 # session 11).
-SHELF_SETTLE_PROGRAMS = ("lift", "place", "push_drag")
+SHELF_SETTLE_PROGRAMS = ("lift", "place", "push_drag", "into_drag")
 
 
 def _wp(
@@ -247,6 +251,22 @@ def _push(grip=CLOSE, yaw=YAW0):
     ]
 
 
+def _drag(*legs):
+    """Grasp the block, lift it DRAG_DZ, slide it through the `legs` (refs, in order), set it down at
+    the last, let go, back off."""
+    slide = [_wp(r, (0, 0, DRAG_DZ), grip=CLOSE, speed=DRAG_SPEED, tol=0.008, max_steps=80) for r in legs]
+    end = legs[-1]
+    return [
+        *_GRASP_BLOCK,
+        _wp(BLOCK0, (0, 0, DRAG_DZ), grip=CLOSE, speed=0.5, tol=0.005, max_steps=10),
+        *slide,
+        _wp(end, (0, 0, 0.0), grip=CLOSE, speed=0.5, tol=0.005, max_steps=8),
+        _wp(end, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
+        _wp(end, (0, 0, HOVER), max_steps=30),
+        _hold(end, (0, 0, HOVER)),
+    ]
+
+
 def _fixture(move, approach=(0.0, 0.0, 0.0), retreat=(0.0, 0.0, HOVER), speed=0.5, close_steps=10):
     """Grasp a handle at HANDLE0 (+ approach offset), move it by `move`, let go, back off by `retreat`.
     `close_steps` of closing before the move and its `speed` cap: see switch_up."""
@@ -284,15 +304,9 @@ PROGRAMS: dict[str, list] = {
     # closed pads, finger axis across the push (open, they let a centred block pass between them:
     # 1 of 8 on the CPU, 2-8% on an H100; closed, 17 of 24 over A-D on the CPU; docs/experts.md)
     "push_into": _push(CLOSE, PLACE),
-    "push_drag": [
-        *_GRASP_BLOCK,
-        _wp(BLOCK0, (0, 0, DRAG_DZ), grip=CLOSE, speed=0.5, tol=0.005, max_steps=10),
-        _wp(GOAL_A, (0, 0, DRAG_DZ), grip=CLOSE, speed=DRAG_SPEED, tol=0.008, max_steps=80),
-        _wp(GOAL_A, (0, 0, 0.0), grip=CLOSE, speed=0.5, tol=0.005, max_steps=8),
-        _wp(GOAL_A, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
-        _wp(GOAL_A, (0, 0, HOVER), max_steps=30),
-        _hold(GOAL_A, (0, 0, HOVER)),
-    ],
+    "push_drag": _drag(GOAL_A),
+    # push_into_drawer from far along x: along x to the drawer's x (GOAL_B) first, then over the edge
+    "into_drag": _drag(GOAL_B, GOAL_A),
     "drawer_open": _fixture((0, -DRAWER_TRAVEL, 0), (0, DRAWER_APPROACH_DY, 0)),
     "drawer_close": _fixture((0, DRAWER_CLOSE_TRAVEL, 0), (0, DRAWER_APPROACH_DY, 0)),
     "slider_left": _fixture((-SLIDER_TRAVEL, 0, 0)),
@@ -562,9 +576,13 @@ def expert_init(
         drag_end = b_pos + jnp.stack([sign * PUSH_TRAVEL, 0.0, 0.0])
         goal_a = jnp.where(is_push, drag_end, place_goal)
         goal_b = carry
-        # into the drawer the same way: slid over the table's front edge, let go above the drawer
+        # into the drawer the same way: slid over the table's front edge, let go above the drawer; a
+        # block far from the drawer's x goes along x first (one diagonal slide lost 6 of 16 such
+        # blocks from the pads in C and D; docs/experts.md, session 13)
         goal_a = jnp.where(is_into, jnp.concatenate([into_target, b_pos[2:]]), goal_a)
-        program = jnp.where(is_into, PROGRAM_NAMES.index("push_drag"), program)
+        goal_b = jnp.where(is_into, jnp.stack([into_target[0], b_pos[1], b_pos[2]]), goal_b)
+        into_prog = "into_drag" if config.into_legs else "push_drag"
+        program = jnp.where(is_into, PROGRAM_NAMES.index(into_prog), program)
     else:
         raise ValueError(f"push_style must be 'drag' or 'side', got {config.push_style!r}")
 

@@ -336,3 +336,34 @@ def test_a_far_block_on_the_shelf_leans_the_hand_towards_it(fns):
     lean = -np.sin(pitch)[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
     away = pos[np.arange(4), np.asarray(es.block), :2] - base
     assert (np.sum(lean[1:3] * away[1:3], -1) > 0).all(), (lean, away)
+
+
+def test_push_into_drawer_from_far_along_x_slides_in_two_legs(fns):
+    """A block far from the drawer's x is slid along x to the drawer's x first and then over the
+    table's front edge (one diagonal slide lost 6 of 16 such blocks from the pads in C and D;
+    docs/experts.md, session 13); a block already in the drawer's width goes straight (its first leg
+    is where it starts). `into_legs=False` keeps the single slide."""
+    reset, step, init, act, rules, placing = fns
+    tasks = ["push_into_drawer"] * 2
+    tid, keys, state = _settled_starts(fns, tasks)
+    es = init(keys, tid, state)
+    block = np.asarray(es.block)
+    assert block[0] == block[1]
+    drawer_x = float(np.asarray(state.obs.layout).reshape(-1, 4, 3)[0, 0, 0])
+    pos = np.asarray(state.info.block_pos).copy()  # [2, 3 blocks, 3]
+    pos[0, block[0], :2] = (drawer_x + 0.2, -0.08)  # far to the right of the drawer
+    pos[1, block[1], :2] = (drawer_x + 0.02, -0.12)  # within the drawer's width
+    state = state.replace(info=state.info.replace(block_pos=jnp.asarray(pos)))
+    es = init(keys, tid, state)
+    assert np.asarray(es.program).tolist() == [experts.PROGRAM_NAMES.index("into_drag")] * 2
+    goal_a = np.asarray(es.refs[:, experts.GOAL_A])
+    goal_b = np.asarray(es.refs[:, experts.GOAL_B])
+    b = pos[np.arange(2), block]
+    np.testing.assert_allclose(goal_a[:, 1], experts.INTO_Y, atol=1e-6)
+    np.testing.assert_allclose(goal_a[:, 0], [drawer_x + 0.05, drawer_x + 0.02], atol=1e-5)
+    # leg 1 keeps the block's y and ends at the drawer's x (clipped to its width)
+    np.testing.assert_allclose(goal_b[:, 1:], b[:, 1:], atol=1e-6)
+    np.testing.assert_allclose(goal_b[:, 0], goal_a[:, 0], atol=1e-6)
+    single = jax.vmap(functools.partial(experts.expert_init, config=experts.ExpertConfig(into_legs=False)))
+    es1 = single(keys, tid, state)
+    assert np.asarray(es1.program).tolist() == [experts.PROGRAM_NAMES.index("push_drag")] * 2

@@ -510,7 +510,9 @@ def expert_init(
     yaw_grasp = jnp.where(kind == K_ROTATE, grasp_yaw(b_yaw, yaw0 - rot / 2), grasp_yaw(b_yaw, yaw0))
     yaw_grasp = jnp.where(held[block], yaw0, yaw_grasp)
     base = nearest_base[block]
-    into_dir = jnp.stack([jnp.clip(b_pos[0], lay[0, 0] - 0.05, lay[0, 0] + 0.05), INTO_Y]) - b_pos[:2]
+    # push_into_drawer's end: past the table's front edge, x kept within 5 cm of the drawer's middle
+    into_target = jnp.stack([jnp.clip(b_pos[0], lay[0, 0] - 0.05, lay[0, 0] + 0.05), INTO_Y])
+    into_dir = into_target - b_pos[:2]
     yaw_across = grasp_yaw(jnp.arctan2(into_dir[1], into_dir[0]), yaw0)  # finger axis across the push
     yaw_place = jnp.select(
         [kind == K_ROTATE, kind == K_STACK, kind == K_INTO],
@@ -554,10 +556,8 @@ def expert_init(
     carry = place_goal.at[2].set(CARRY_Z)
     # push_into_drawer: closed fingers push the block from behind over the table's front edge, towards
     # a point above the drawer (x kept inside the drawer's width).
-    into_target = jnp.stack([jnp.clip(b_pos[0], drawer_handle[0] - 0.05, drawer_handle[0] + 0.05), INTO_Y])
-    d_xy = into_target - b_pos[:2]
-    into_len = jnp.linalg.norm(d_xy)
-    d_xy = d_xy / (into_len + 1e-9)
+    into_len = jnp.linalg.norm(into_dir)
+    d_xy = into_dir / (into_len + 1e-9)
     u = jnp.stack([jnp.cos(b_yaw), jnp.sin(b_yaw)])
     ext_d = jnp.abs(b_half[0] * (d_xy @ u)) + jnp.abs(b_half[1] * (d_xy[0] * -u[1] + d_xy[1] * u[0]))
     into_start = jnp.concatenate([b_pos[:2] - d_xy * (ext_d + PUSH_GAP), b_pos[2:] - 0.005])
@@ -580,7 +580,7 @@ def expert_init(
         # block far from the drawer's x goes along x first (one diagonal slide lost 6 of 16 such
         # blocks from the pads in C and D; docs/experts.md, session 13)
         goal_a = jnp.where(is_into, jnp.concatenate([into_target, b_pos[2:]]), goal_a)
-        goal_b = jnp.where(is_into, jnp.stack([into_target[0], b_pos[1], b_pos[2]]), goal_b)
+        goal_b = jnp.where(is_into, b_pos.at[0].set(into_target[0]), goal_b)
         into_prog = "into_drag" if config.into_legs else "push_drag"
         program = jnp.where(is_into, PROGRAM_NAMES.index(into_prog), program)
     else:

@@ -46,10 +46,11 @@ Choices and differences from CALVIN's demonstrations:
   leans likewise when the switch is on the desk's right. The closed-finger side push ("side") needs the
   tcp beside the block, beyond the arm's reach for blocks at x > 0.3 in scenes C/D.
 - push_into_drawer drags too: the block is grasped, slid along x to the drawer's x, then over the
-  table's front edge to y = -0.31 above the open drawer (x kept in the drawer's width) and let go
-  (`into_drag`; one diagonal slide lost far blocks from the pads). With "side", closed pads push it
-  from behind with the finger axis across the push (`push_into`); the block tends to slide off
-  their narrow face sideways (docs/experts.md).
+  table's front edge to y = -0.31 above the open drawer (x kept in the drawer's width) and let go;
+  before that second leg the hand turns the block so that a pad pushes it (`into_drag_turn`; one
+  diagonal slide, and legs with the pads across the motion, lost blocks from the pads). With "side",
+  closed pads push it from behind with the finger axis across the push (`push_into`); the block
+  tends to slide off their narrow face sideways (docs/experts.md).
 - place_in_slider puts the block on the shelf side the door leaves free (`ExpertConfig.slider_side
   = "free"`: right when the slider is left, left when it is right). CALVIN's symbolic effect names the
   other side (slider=right -> block slider_right); "symbolic" follows that instead. Our door does not
@@ -154,6 +155,8 @@ class ExpertConfig:
       shelf_lean: lean the hand for a block on the shelf beyond SHELF_LEAN_FROM (off: vertical).
       into_legs: push_into_drawer's drag goes along x to the drawer's x, then over the table's edge
         (off: one straight slide).
+      into_turn: with `into_legs`, the hand turns the held block before the leg over the edge so that
+        a pad pushes it (finger axis along y); off: the grasp's yaw throughout.
       env_config: the env's EnvConfig (action scales).
     """
 
@@ -165,6 +168,7 @@ class ExpertConfig:
     servo_gain: float = 0.4
     shelf_lean: bool = True
     into_legs: bool = True
+    into_turn: bool = True
     env_config: EnvConfig = EnvConfig()
 
 
@@ -184,7 +188,7 @@ SETTLE_TOL = 0.01
 # ~5 cm ahead of the arm: a hover reached in passing overshot by 3 cm and the descent swept the block
 # along the shelf. Programs that begin with a block grasp settle their hover there (docs/experts.md,
 # session 11).
-SHELF_SETTLE_PROGRAMS = ("lift", "place", "push_drag", "into_drag")
+SHELF_SETTLE_PROGRAMS = ("lift", "place", "push_drag", "into_drag", "into_drag_turn")
 
 
 def _wp(
@@ -251,19 +255,25 @@ def _push(grip=CLOSE, yaw=YAW0):
     ]
 
 
-def _drag(*legs):
+def _drag(*legs, yaws=None):
     """Grasp the block, lift it DRAG_DZ, slide it through the `legs` (refs, in order), set it down at
-    the last, let go, back off."""
-    slide = [_wp(r, (0, 0, DRAG_DZ), grip=CLOSE, speed=DRAG_SPEED, tol=0.008, max_steps=80) for r in legs]
-    end = legs[-1]
+    the last, let go, back off. `yaws` (one per leg; default GRASP): the hand turns the held block to a
+    leg's yaw where that leg starts."""
+    yaws = yaws or (GRASP,) * len(legs)
+    slide, at, yaw = [], BLOCK0, GRASP
+    for r, y in zip(legs, yaws, strict=True):
+        if y != yaw:
+            slide.append(_wp(at, (0, 0, DRAG_DZ), yaw=y, grip=CLOSE, speed=0.5, tol=0.008, max_steps=50))
+        slide.append(_wp(r, (0, 0, DRAG_DZ), yaw=y, grip=CLOSE, speed=DRAG_SPEED, tol=0.008, max_steps=80))
+        at, yaw = r, y
     return [
         *_GRASP_BLOCK,
         _wp(BLOCK0, (0, 0, DRAG_DZ), grip=CLOSE, speed=0.5, tol=0.005, max_steps=10),
         *slide,
-        _wp(end, (0, 0, 0.0), grip=CLOSE, speed=0.5, tol=0.005, max_steps=8),
-        _wp(end, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
-        _wp(end, (0, 0, HOVER), max_steps=30),
-        _hold(end, (0, 0, HOVER)),
+        _wp(at, (0, 0, 0.0), yaw=yaw, grip=CLOSE, speed=0.5, tol=0.005, max_steps=8),
+        _wp(at, yaw=yaw, grip=OPEN, tol=1.0, min_steps=10, max_steps=10),
+        _wp(at, (0, 0, HOVER), yaw=yaw, max_steps=30),
+        _hold(at, (0, 0, HOVER), yaw=yaw),
     ]
 
 
@@ -307,6 +317,7 @@ PROGRAMS: dict[str, list] = {
     "push_drag": _drag(GOAL_A),
     # push_into_drawer from far along x: along x to the drawer's x (GOAL_B) first, then over the edge
     "into_drag": _drag(GOAL_B, GOAL_A),
+    "into_drag_turn": _drag(GOAL_B, GOAL_A, yaws=(GRASP, PLACE)),
     "drawer_open": _fixture((0, -DRAWER_TRAVEL, 0), (0, DRAWER_APPROACH_DY, 0)),
     "drawer_close": _fixture((0, DRAWER_CLOSE_TRAVEL, 0), (0, DRAWER_APPROACH_DY, 0)),
     "slider_left": _fixture((-SLIDER_TRAVEL, 0, 0)),
@@ -581,7 +592,12 @@ def expert_init(
         # blocks from the pads in C and D; docs/experts.md, session 13)
         goal_a = jnp.where(is_into, jnp.concatenate([into_target, b_pos[2:]]), goal_a)
         goal_b = jnp.where(is_into, b_pos.at[0].set(into_target[0]), goal_b)
-        into_prog = "into_drag" if config.into_legs else "push_drag"
+        turn = config.into_legs and config.into_turn
+        into_prog = ("into_drag_turn" if turn else "into_drag") if config.into_legs else "push_drag"
+        # leg 2 runs along -y: the hand turns the block so that its finger axis runs along y and the
+        # back pad pushes it (across the motion, friction alone held it and it slid out of the pads;
+        # docs/experts.md, session 14); of the two such yaws, the one nearer the rest yaw
+        yaw_place = jnp.where(is_into & turn, grasp_yaw(jnp.float32(0.0), yaw0), yaw_place)
         program = jnp.where(is_into, PROGRAM_NAMES.index(into_prog), program)
     else:
         raise ValueError(f"push_style must be 'drag' or 'side', got {config.push_style!r}")

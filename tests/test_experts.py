@@ -342,7 +342,9 @@ def test_push_into_drawer_from_far_along_x_slides_in_two_legs(fns):
     """A block far from the drawer's x is slid along x to the drawer's x first and then over the
     table's front edge (one diagonal slide lost 6 of 16 such blocks from the pads in C and D;
     docs/experts.md, session 13); a block already in the drawer's width goes straight (its first leg
-    is where it starts). `into_legs=False` keeps the single slide."""
+    is where it starts). Before the leg over the edge the hand turns the block so that the finger axis
+    runs along y and a pad pushes it (`into_turn`; with the axis across the motion the block slid out
+    of the pads, docs/experts.md, session 14). `into_legs=False` keeps the single slide."""
     reset, step, init, act, rules, placing = fns
     tasks = ["push_into_drawer"] * 2
     tid, keys, state = _settled_starts(fns, tasks)
@@ -355,7 +357,21 @@ def test_push_into_drawer_from_far_along_x_slides_in_two_legs(fns):
     pos[1, block[1], :2] = (drawer_x + 0.02, -0.12)  # within the drawer's width
     state = state.replace(info=state.info.replace(block_pos=jnp.asarray(pos)))
     es = init(keys, tid, state)
-    assert np.asarray(es.program).tolist() == [experts.PROGRAM_NAMES.index("into_drag")] * 2
+    assert np.asarray(es.program).tolist() == [experts.PROGRAM_NAMES.index("into_drag_turn")] * 2
+    # the finger axis (sin yaw, -cos yaw) along y, within a quarter turn of the rest yaw
+    yaw_leg2 = np.asarray(es.yaws[:, experts.PLACE])
+    np.testing.assert_allclose(np.sin(yaw_leg2), 0.0, atol=1e-5)
+    assert np.all(np.abs(yaw_leg2 - np.asarray(es.yaws[:, experts.YAW0])) <= np.pi / 2 + 1e-5)
+    prog = experts.PROGRAMS["into_drag_turn"]
+    legs = [w for w in prog if w[0] in (experts.GOAL_B, experts.GOAL_A) and w[3] == experts.CLOSE]
+    assert [(w[0], w[2]) for w in legs[:3]] == [
+        (experts.GOAL_B, experts.GRASP),  # leg 1, the grasp's yaw
+        (experts.GOAL_B, experts.PLACE),  # the turn, where leg 1 ended
+        (experts.GOAL_A, experts.PLACE),  # leg 2
+    ]
+    no_turn = jax.vmap(functools.partial(experts.expert_init, config=experts.ExpertConfig(into_turn=False)))
+    no_turn_prog = np.asarray(no_turn(keys, tid, state).program).tolist()
+    assert no_turn_prog == [experts.PROGRAM_NAMES.index("into_drag")] * 2
     goal_a = np.asarray(es.refs[:, experts.GOAL_A])
     goal_b = np.asarray(es.refs[:, experts.GOAL_B])
     b = pos[np.arange(2), block]

@@ -593,11 +593,11 @@ def expert_init(
         goal_a = jnp.where(is_into, jnp.concatenate([into_target, b_pos[2:]]), goal_a)
         goal_b = jnp.where(is_into, b_pos.at[0].set(into_target[0]), goal_b)
         turn = config.into_legs and config.into_turn
-        into_prog = ("into_drag_turn" if turn else "into_drag") if config.into_legs else "push_drag"
+        into_prog = "into_drag_turn" if turn else "into_drag" if config.into_legs else "push_drag"
         # leg 2 runs along -y: the hand turns the block so that its finger axis runs along y and the
         # back pad pushes it (across the motion, friction alone held it and it slid out of the pads;
-        # docs/experts.md, session 14); of the two such yaws, the one nearer the rest yaw
-        yaw_place = jnp.where(is_into & turn, grasp_yaw(jnp.float32(0.0), yaw0), yaw_place)
+        # docs/experts.md, session 14); of the two such yaws, the one nearer the task's starting yaw
+        yaw_place = jnp.where(is_into & turn, grasp_yaw(0.0, yaw0), yaw_place)
         program = jnp.where(is_into, PROGRAM_NAMES.index(into_prog), program)
     else:
         raise ValueError(f"push_style must be 'drag' or 'side', got {config.push_style!r}")

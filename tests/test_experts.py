@@ -358,7 +358,7 @@ def test_push_into_drawer_from_far_along_x_slides_in_two_legs(fns):
     state = state.replace(info=state.info.replace(block_pos=jnp.asarray(pos)))
     es = init(keys, tid, state)
     assert np.asarray(es.program).tolist() == [experts.PROGRAM_NAMES.index("into_drag_turn")] * 2
-    # the finger axis (sin yaw, -cos yaw) along y, within a quarter turn of the rest yaw
+    # the finger axis (sin yaw, -cos yaw) along y, within a quarter turn of the task's starting yaw
     yaw_leg2 = np.asarray(es.yaws[:, experts.PLACE])
     np.testing.assert_allclose(np.sin(yaw_leg2), 0.0, atol=1e-5)
     assert np.all(np.abs(yaw_leg2 - np.asarray(es.yaws[:, experts.YAW0])) <= np.pi / 2 + 1e-5)

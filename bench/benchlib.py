@@ -95,6 +95,14 @@ def compile_delta(before: dict) -> dict:
 # Metadata
 
 
+def check_scenes(parser, scenes: str) -> None:
+    """Exits through `parser.error` unless `scenes` is a non-empty string of scene letters (A-D)."""
+    from rftf_jax.envs import layouts
+
+    if not scenes or any(s not in layouts.SCENES for s in scenes):
+        parser.error(f"--scenes must be letters of {layouts.SCENES}, got {scenes!r}")
+
+
 def _version(mod: str):
     try:
         from importlib.metadata import version

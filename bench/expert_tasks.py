@@ -41,14 +41,12 @@ def main(argv=None) -> int:
     import numpy as np
 
     from rftf_jax import evaluate, experts, jaxcache
-    from rftf_jax.envs import EnvConfig, layouts, make_env
+    from rftf_jax.envs import EnvConfig, make_env
     from rftf_jax.envs.playtable import PlaytableEnv
     from rftf_jax.tasks import symbolic
 
     jaxcache.enable()
-    bad = [s for s in args.scenes if s not in layouts.SCENES]
-    if bad or not args.scenes:
-        p.error(f"--scenes must be letters of {layouts.SCENES}, got {args.scenes!r}")
+    benchlib.check_scenes(p, args.scenes)
     tasks = None
     if args.tasks:
         unknown = [t for t in args.tasks if t not in symbolic.TASK_IDS]

@@ -183,3 +183,24 @@ def test_value_sweep_trains_each_learning_rate(tmp_path):
     assert sorted(p.name for p in (tmp_path / "work").iterdir() if p.is_dir()) == ["lr0.0001", "lr0.001"]
     with pytest.raises(SystemExit):
         value_sweep.main(["--data", str(ds), "--lrs", "fast"])
+
+
+def test_chained_task_prefixes_admit_their_task():
+    """bench/expert_chained_tasks.py's prefixes: the shortest, and each one, applied symbolically to
+    its CALVIN initial state, leaves a state in which the task applies (which none of those states is)."""
+    import expert_chained_tasks as ect
+
+    from rftf_jax.tasks import symbolic
+
+    states = symbolic.initial_states()
+    for task, n in (("lift_red_block_drawer", 1), ("place_in_slider", 1), ("unstack_block", 2)):
+        found = ect.prefixes(task)
+        assert found and all(len(pre) == n for _, pre in found)
+        assert not any(symbolic.applicable(s, task) for s in states)
+        for i, pre in found:
+            s = states[i]
+            for t in pre:
+                s = symbolic.apply_task(s, t)
+            assert symbolic.applicable(s, task)
+    assert {pre for _, pre in ect.prefixes("lift_red_block_drawer")} == {("push_into_drawer",)}
+    assert all(pre[1] == "stack_block" for _, pre in ect.prefixes("unstack_block"))

@@ -34,19 +34,21 @@ def prefixes(task: str, max_len: int = 2) -> list[tuple[int, tuple[str, ...]]]:
     """(initial state index, prefix) pairs of the shortest prefix length whose result admits `task`."""
     from rftf_jax.tasks import symbolic
 
-    states = symbolic.initial_states()
+    # the initial states are the first rows of the transition table, in initial_states() order
+    step = symbolic.transition_table().tolist()
+    target = symbolic.task_id(task)
     for n in range(1, max_len + 1):
         found = []
-        for i, s0 in enumerate(states):
-            for pre in itertools.product(symbolic.TASK_NAMES, repeat=n):
-                s = s0
+        for i in range(len(symbolic.initial_state_codes())):
+            for pre in itertools.product(range(symbolic.NUM_TASKS), repeat=n):
+                s = i
                 for t in pre:
-                    if not symbolic.applicable(s, t):
+                    s = step[s][t]
+                    if s < 0:
                         break
-                    s = symbolic.apply_task(s, t)
                 else:
-                    if symbolic.applicable(s, task):
-                        found.append((i, pre))
+                    if step[s][target] >= 0:
+                        found.append((i, tuple(symbolic.TASK_NAMES[t] for t in pre)))
         if found:
             return found
     raise ValueError(f"no prefix of at most {max_len} tasks admits {task}")
@@ -118,7 +120,7 @@ def main(argv=None) -> int:
                 "rate": float(won.sum() / max(tried.sum(), 1)),
                 "prefix_rate": float(tried.mean()),
                 "diverged": int(diverged[m].sum()),
-                "prefixes": sorted({"+".join(r[2]) for r in rows if r[0] == s and r[1] == task}),
+                "prefixes": sorted({"+".join(rows[k][2]) for k in np.flatnonzero(m)}),
             }
     result = {
         "benchmark": "expert_chained_tasks",

@@ -633,7 +633,12 @@ def expert_init(
     back = jnp.where(near_switch, jnp.array([0.0, SWITCH_LEAVE_DY, 0.0]), jnp.array([0.0, 0.0, HOVER]))
     leave = tcp0 + back
     uses_lift = program == PROGRAM_NAMES.index("place")
-    phase0 = jnp.where(uses_lift & held[block] & (kind != K_UNSTACK), CARRY_PHASE, 0)
+    at_carry = uses_lift & held[block] & (kind != K_UNSTACK)
+    phase0 = jnp.where(at_carry, CARRY_PHASE, 0)
+    # A block lifted with the hand leaned (a far shelf block) turns with the hand: straightening it
+    # for the carry tipped the block by the lean in the pads, and a tipped block fell off its stack
+    # (docs/experts.md, session 16). Carry and set it down with the hand as it is.
+    pitch = jnp.where(at_carry, env_state.target_euler[1], pitch).astype(jnp.float32)
     return ExpertState(
         program=program.astype(jnp.int32),
         phase=jnp.asarray(phase0, jnp.int32),

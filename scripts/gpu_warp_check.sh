@@ -2,6 +2,7 @@
 # MJX's Warp implementation on the GPU machine, after `scripts/gpu_warp.sh` installed it. Jobs, in the
 # order given (default: all, which is more than one 600 s device call holds):
 #   tasks    the expert's single-task table (the demonstrations issue's 50 episodes per task and scene)
+#   chained  the same for the seven tasks that need a prefix (bench/expert_chained_tasks.py)
 #   budget   the paper's fine-tuning budget (1000 episodes, random policy), end to end with compile
 #   eval     1000 CALVIN chains with a random network policy, end to end with compile
 #   physics  physics throughput Warp vs JAX vs native MuJoCo (host cores) at 16384 envs
@@ -22,10 +23,11 @@ run() {  # name timeout args...
   timeout "$limit" python "$@" >"$OUT/$name.log" 2>&1
   echo "== $name: exit $? after $((SECONDS - t0)) s"; tr '\r' '\n' <"$OUT/$name.log" | grep -v '^\s*steps ' | tail -n 40
 }
-[ $# -eq 0 ] && set -- tasks budget eval physics chains
+[ $# -eq 0 ] && set -- tasks chained budget eval physics chains
 for job in "$@"; do
   case $job in
     tasks) run expert_tasks_$impl "${T_tasks:-260}" bench/expert_tasks.py --impl $impl --episodes 50 --out "$OUT/expert_tasks_$impl.json" ;;
+    chained) run expert_chained_tasks_$impl "${T_chained:-160}" bench/expert_chained_tasks.py --impl $impl --episodes 50 --out "$OUT/expert_chained_tasks_$impl.json" ;;
     budget) run finetune_budget_$impl "${T_budget:-200}" bench/finetune_budget.py --impl $impl --out "$OUT/finetune_budget_$impl.json" ;;
     eval) run eval_1000_$impl "${T_eval:-150}" bench/eval_chains.py --impl $impl --num-sequences 1000 --out "$OUT/eval_1000_$impl.json" ;;
     physics) run physics "${T_physics:-150}" bench/physics.py --impl $impl jax --batch 16384 --steps 100 --reps 2 --out "$OUT/physics.json" ;;

@@ -338,6 +338,30 @@ def test_a_far_block_on_the_shelf_leans_the_hand_towards_it(fns):
     assert (np.sum(lean[1:3] * away[1:3], -1) > 0).all(), (lean, away)
 
 
+def test_a_block_lifted_with_the_hand_leaned_is_carried_leaned(fns):
+    """A place task that starts with the block in the hand (after a lift in a chain) keeps the hand's
+    lean: a far shelf block is lifted leaned, turns with the hand, and straightening the hand for the
+    carry tipped it in the pads (0.5-0.6 rad), so that it fell off its stack (docs/experts.md,
+    session 16). Without a block in the hand the lean is the task's own (none for a table lift).
+    No stepping: expert_init on states whose contacts and target lean are set by hand."""
+    _, _, init, _, _, _ = fns
+    tasks = ["stack_block", "place_in_drawer", "stack_block", "lift_red_block_table"]
+    tid, keys, state = _settled_starts(fns, tasks)
+    contacts = np.asarray(state.info.contacts).copy()  # [4, 3 blocks, 7 surfaces]
+    contacts[:3, 0] = False
+    contacts[:3, 0, 0] = True  # red touches the robot only: held
+    lean = np.asarray([experts.SHELF_TILT, -experts.SHELF_TILT, 0.0, experts.SHELF_TILT], np.float32)
+    target = np.asarray(state.target_euler).copy()
+    target[:, 1] = lean
+    state = state.replace(
+        info=state.info.replace(contacts=jnp.asarray(contacts)), target_euler=jnp.asarray(target)
+    )
+    es = init(keys, tid, state)
+    np.testing.assert_array_equal(np.asarray(es.block)[:3], 0)
+    np.testing.assert_array_equal(np.asarray(es.phase), [experts.CARRY_PHASE] * 3 + [0])
+    np.testing.assert_allclose(np.asarray(es.pitch), [lean[0], lean[1], 0.0, 0.0], atol=1e-6)
+
+
 def test_push_into_drawer_from_far_along_x_slides_in_two_legs(fns):
     """A block far from the drawer's x is slid along x to the drawer's x first and then over the
     table's front edge (one diagonal slide lost 6 of 16 such blocks from the pads in C and D;

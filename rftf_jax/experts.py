@@ -135,6 +135,11 @@ SWITCH_TILT_FROM_X = 0.15  # the switch_down handle's x beyond which the hand le
 ROBOT_BASE_XY = (-0.34, -0.46)
 SHELF_LEAN_FROM = 0.74
 SHELF_TILT = 0.6
+# place_in_slider's shelf spots farther than this from the arm's base (the outer right spot in B, 0.82 m,
+# and C, 0.80 m) lost blocks from the pads on the way down or past the board's end (docs/experts.md,
+# session 16): they are chosen only when clearer of the other blocks by SHELF_FAR_PENALTY (m).
+SHELF_PLACE_REACH = 0.79
+SHELF_FAR_PENALTY = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,6 +158,8 @@ class ExpertConfig:
         0.02 / gain m from the goal, then a geometric approach. Gain 1 (reach the goal in one step)
         makes the arm chatter by 2 cm near the edge of its reach (x > 0.25 on the table); 0.4 settles.
       shelf_lean: lean the hand for a block on the shelf beyond SHELF_LEAN_FROM (off: vertical).
+      shelf_near_place: place_in_slider avoids shelf spots beyond SHELF_PLACE_REACH unless they are
+        clearer of the other blocks by SHELF_FAR_PENALTY (off: the clearest spot wherever it is).
       into_legs: push_into_drawer's drag goes along x to the drawer's x, then over the table's edge
         (off: one straight slide).
       into_turn: with `into_legs`, the hand turns the held block before the leg over the edge so that
@@ -167,6 +174,7 @@ class ExpertConfig:
     push_style: str = "drag"
     servo_gain: float = 0.4
     shelf_lean: bool = True
+    shelf_near_place: bool = True
     into_legs: bool = True
     into_turn: bool = True
     env_config: EnvConfig = EnvConfig()
@@ -549,7 +557,10 @@ def expert_init(
     others = jnp.arange(3) != block
     d_c = jnp.linalg.norm(cand[:, None, :2] - pos[None, :, :2], axis=-1)
     d_c = jnp.min(jnp.where(others[None, :], d_c, 1e3), axis=1)
-    shelf_goal = cand[jnp.argmax(d_c - jnp.array([0.0, 0.01, 0.01]))]
+    far_spot = jnp.linalg.norm(cand[:, :2] - jnp.asarray(ROBOT_BASE_XY), axis=-1) > SHELF_PLACE_REACH
+    far_spot = far_spot & config.shelf_near_place
+    score = d_c - jnp.array([0.0, 0.01, 0.01]) - jnp.where(far_spot, SHELF_FAR_PENALTY, 0.0)
+    shelf_goal = cand[jnp.argmax(score)]
 
     drawer_handle = lay[0]
     drawer_bottom_top = drawer_handle[2] - 0.06  # handle at mount + 0.02, bottom's top at mount - 0.04

@@ -180,6 +180,38 @@ def test_place_goals_lie_on_their_surfaces(fns):
     assert abs(goal[2, 0] - handle[0]) < 0.05 and goal[2, 1] > handle[1] and goal[2, 2] < 0.46
 
 
+def test_place_in_slider_keeps_off_the_far_end_of_the_shelf(fns):
+    """place_in_slider takes the clearest of three spots on the free half of the shelf, but one
+    farther than SHELF_PLACE_REACH from the arm's base (the outer right spot in B and C) only when
+    it is clearer by SHELF_FAR_PENALTY: blocks set down there slipped out of the pads or past the
+    board's end (docs/experts.md, session 17). Scene D's shelf is moved to B's place (x + 0.108) by
+    hand; at D's own place the same blocks give the outer spot. No stepping: expert_init only."""
+    reset, _, init, _, _, _ = fns
+    tid = jnp.full(2, symbolic.TASK_NAMES.index("place_in_slider"), jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    codes = jnp.asarray(np.stack([symbolic.encode_state(dict(BASE, slider="left"))] * 2))
+    state = reset(keys, jnp.full(2, SCENE_D, jnp.int32), codes)
+    centre = np.asarray(state.info.shelf_center_x).copy()  # [2]
+    centre[0] = 0.093  # scene B's cabinet
+    pos = np.asarray(state.info.block_pos).copy()  # [2, 3 blocks, 3]
+    pos[:, 1, :2] = np.stack([centre + 0.08, np.full(2, 0.085)], -1)  # blue on the inner spot
+    pos[:, 2, :2] = np.stack([centre - 0.1, np.full(2, 0.085)], -1)  # pink on the other half
+    state = state.replace(
+        info=state.info.replace(shelf_center_x=jnp.asarray(centre), block_pos=jnp.asarray(pos))
+    )
+    es = init(keys, tid, state)
+    assert np.asarray(es.block).tolist() == [0, 0]  # red, from the table
+    reach = np.linalg.norm(np.asarray(es.refs[:, experts.GOAL_A, :2]) - experts.ROBOT_BASE_XY, axis=-1)
+    dx = np.asarray(es.refs[:, experts.GOAL_A, 0]) - centre
+    np.testing.assert_allclose(dx, [0.13, 0.18], atol=1e-5)  # B: the middle spot; D: the outer one
+    assert reach[0] < experts.SHELF_PLACE_REACH < reach[0] + 0.05
+    anywhere = jax.vmap(
+        functools.partial(experts.expert_init, config=experts.ExpertConfig(shelf_near_place=False))
+    )
+    dx_off = np.asarray(anywhere(keys, tid, state).refs[:, experts.GOAL_A, 0]) - centre
+    np.testing.assert_allclose(dx_off, [0.18, 0.18], atol=1e-5)
+
+
 def test_chained_start_lets_go_of_the_switch(fns):
     """In a chain the next subtask begins the moment the last one's rule fires, here with the pads
     closed on the lightbulb switch's handle. The next expert first lets go and backs off (without it

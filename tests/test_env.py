@@ -108,6 +108,35 @@ def test_batched_layout_matches_native(env, start):
             np.testing.assert_allclose(start.data.xanchor[sid, jid], d.xanchor[jid], atol=1e-5)
 
 
+def test_block_geometry_and_inertia_follow_each_scene_s_sizes(env):
+    """Each scene's blocks carry their own size everywhere the physics reads it. Warp's broadphase
+    culls pairs by `geom_aabb`: left at scene A's sizes, a pad on the end of another scene's larger
+    block lost its contacts and the block was flung from the closed gripper (docs/scenes.md). The
+    inertia (a solid box of 0.08 kg) and the solver weights derived from it follow the size too; for
+    scene A they equal what MuJoCo's compiler gives the XML."""
+    names = [f"{c}_block" for c in ("red", "blue", "pink")]
+    blocks = [mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in names]
+    bodies = env.mj_model.geom_bodyid[blocks]
+    xml = env.mj_model
+    for sid, scene in enumerate(SCENES):
+        half = np.asarray(layout(scene).block_half_sizes)
+        mm = env.model_for_scene(jnp.int32(sid))
+        np.testing.assert_allclose(np.asarray(mm.geom_size)[blocks], half, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(mm.geom_aabb)[blocks, 1], half, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(mm.geom_aabb)[blocks, 0], 0.0, atol=1e-7)
+        m = env.mj_model_for(scene)
+        np.testing.assert_allclose(m.geom_aabb[blocks], np.concatenate([0 * half, half], -1), atol=1e-7)
+        h2 = half**2
+        inertia = 0.08 / 3 * np.stack([h2[:, 1] + h2[:, 2], h2[:, 0] + h2[:, 2], h2[:, 0] + h2[:, 1]], -1)
+        np.testing.assert_allclose(np.asarray(mm.body_inertia)[bodies], inertia, rtol=1e-5)
+        np.testing.assert_allclose(m.body_inertia[bodies], inertia, rtol=1e-6)
+        rot_weight = np.mean(1.0 / inertia, axis=1)
+        np.testing.assert_allclose(np.asarray(mm.body_invweight0)[bodies, 1], rot_weight, rtol=1e-5)
+        if scene == "A":
+            for f in ("body_inertia", "body_invweight0", "dof_invweight0"):
+                np.testing.assert_allclose(np.asarray(getattr(mm, f)), getattr(xml, f), rtol=1e-5, err_msg=f)
+
+
 def test_observation_shapes(start):
     assert start.obs.robot_obs.shape == (B, 15)
     assert start.obs.scene_obs.shape == (B, 24)

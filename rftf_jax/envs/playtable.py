@@ -3,7 +3,8 @@
 
 One MjModel serves all four scenes. What differs per scene is data, looked up by `state.scene_id`
 inside `step`: fixture mounts are mocap bodies (their `mocap_pos` lives in `mjx.Data`), block sizes are
-a per-scene `geom_size` table swapped into the model. So a single `jax.vmap` steps envs of A, B, C and
+per-scene tables swapped into the model (`geom_size` and what follows from it: bounding sphere and box,
+inertia, solver weights). So a single `jax.vmap` steps envs of A, B, C and
 D together with no per-env model copies.
 
 Scene ids are global: A=0, B=1, C=2, D=3, whatever subset the env was made for; the subset only
@@ -308,16 +309,29 @@ class PlaytableEnv:
         body_pos = np.tile(m.body_pos[None], (4, 1, 1))
         geom_size = np.tile(m.geom_size[None], (4, 1, 1))
         geom_rbound = np.tile(m.geom_rbound[None], (4, 1))
+        geom_aabb = np.tile(m.geom_aabb.reshape(1, m.ngeom, 2, 3), (4, 1, 1, 1))  # [.., (centre, half)]
         for s, lay in enumerate(all_layouts):
             mocap[s, self._mount_mocap] = lay.mounts
             body_pos[s, mount_bodies] = lay.mounts
             geom_size[s, self._block_geom] = lay.block_half_sizes
             geom_rbound[s, self._block_geom] = np.linalg.norm(lay.block_half_sizes, axis=-1)
+            geom_aabb[s, self._block_geom, 1] = lay.block_half_sizes
+        # A block's inertia (and the solver's per-body and per-dof weights derived from it) follows
+        # its scene's size, as MuJoCo's compiler gives it from the box; taken from each scene's
+        # native model.
+        natives = [self.mj_model_for(s) for s in layouts.SCENES]
+        body_inertia = np.stack([n.body_inertia for n in natives])
+        body_invweight0 = np.stack([n.body_invweight0 for n in natives])
+        dof_invweight0 = np.stack([n.dof_invweight0 for n in natives])
         self._layouts = all_layouts
         self._scene_mocap = jnp.asarray(mocap, dtype=jnp.float32)
         self._scene_body_pos = jnp.asarray(body_pos, dtype=jnp.float32)
         self._scene_geom_size = jnp.asarray(geom_size, dtype=jnp.float32)
         self._scene_geom_rbound = jnp.asarray(geom_rbound, dtype=jnp.float32)
+        self._scene_geom_aabb = jnp.asarray(geom_aabb, dtype=jnp.float32)
+        self._scene_body_inertia = jnp.asarray(body_inertia, dtype=jnp.float32)
+        self._scene_body_invweight0 = jnp.asarray(body_invweight0, dtype=jnp.float32)
+        self._scene_dof_invweight0 = jnp.asarray(dof_invweight0, dtype=jnp.float32)
         self._scene_regions = jnp.asarray(np.stack([lay.regions for lay in all_layouts]), jnp.float32)
         self._scene_block_half = jnp.asarray(
             np.stack([lay.block_half_sizes for lay in all_layouts]), jnp.float32
@@ -368,6 +382,12 @@ class PlaytableEnv:
         m.body_pos[body_of_mocap[self._mount_mocap]] = lay.mounts
         m.geom_size[self._block_geom] = lay.block_half_sizes
         m.geom_rbound[self._block_geom] = np.linalg.norm(lay.block_half_sizes, axis=-1)
+        m.geom_aabb[self._block_geom, 3:] = lay.block_half_sizes
+        # a solid box of half extents h: I = mass / 3 * (h_y^2 + h_z^2, h_x^2 + h_z^2, h_x^2 + h_y^2)
+        h2 = np.square(lay.block_half_sizes)
+        mass = m.body_mass[self._block_body][:, None]
+        m.body_inertia[self._block_body] = mass / 3.0 * (h2.sum(axis=1, keepdims=True) - h2)
+        mujoco.mj_setConst(m, mujoco.MjData(m))  # the invweight0s, from the new inertia
         table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table_top")
         m.geom_rgba[table] = lay.table_rgba
         return m
@@ -410,11 +430,20 @@ class PlaytableEnv:
         places a mocap body at `mocap_pos` but computes its child bodies from the model's `body_pos`
         (mjx/_src/smooth.py, kinematics), so without this the fixtures of every scene sat at scene A's
         places there. Warp follows `mocap_pos` alone.
+
+        The blocks' `geom_aabb` must follow their size: Warp's broadphase drops a pair whose boxes
+        (`geom_aabb`, not `geom_size`) do not overlap, and with scene A's sizes a pad holding another
+        scene's 8 cm block 2-3 cm off its middle lost its contacts and the block was flung out of the
+        closed gripper, where native MuJoCo from the same state held it (docs/scenes.md).
         """
         return self._mjx_model.replace(
             body_pos=self._scene_body_pos[scene_id],
             geom_size=self._scene_geom_size[scene_id],
             geom_rbound=self._scene_geom_rbound[scene_id],
+            geom_aabb=self._scene_geom_aabb[scene_id],
+            body_inertia=self._scene_body_inertia[scene_id],
+            body_invweight0=self._scene_body_invweight0[scene_id],
+            dof_invweight0=self._scene_dof_invweight0[scene_id],
         )
 
     # ----------------------------------------------------------------------------------------------

@@ -237,6 +237,19 @@ def load_mj_model() -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_path(str(SCENE_XML))
 
 
+# Model fields that differ per scene: the mounts' `body_pos` and what follows from the blocks' sizes
+# (bounding sphere and box, inertia, and the solver's weights derived from it; `mj_model_for`).
+_SCENE_FIELDS = (
+    "body_pos",
+    "geom_size",
+    "geom_rbound",
+    "geom_aabb",
+    "body_inertia",
+    "body_invweight0",
+    "dof_invweight0",
+)
+
+
 class PlaytableEnv:
     """The batched-by-vmap playtable. Build with `rftf_jax.envs.make_env`.
 
@@ -306,32 +319,20 @@ class PlaytableEnv:
         mocap = np.tile(m.body_pos[m.body_mocapid >= 0][None], (4, 1, 1))
         mocap_order = np.argsort(m.body_mocapid[m.body_mocapid >= 0])
         mocap = mocap[:, mocap_order]
-        body_pos = np.tile(m.body_pos[None], (4, 1, 1))
-        geom_size = np.tile(m.geom_size[None], (4, 1, 1))
-        geom_rbound = np.tile(m.geom_rbound[None], (4, 1))
-        geom_aabb = np.tile(m.geom_aabb.reshape(1, m.ngeom, 2, 3), (4, 1, 1, 1))  # [.., (centre, half)]
         for s, lay in enumerate(all_layouts):
             mocap[s, self._mount_mocap] = lay.mounts
-            body_pos[s, mount_bodies] = lay.mounts
-            geom_size[s, self._block_geom] = lay.block_half_sizes
-            geom_rbound[s, self._block_geom] = np.linalg.norm(lay.block_half_sizes, axis=-1)
-            geom_aabb[s, self._block_geom, 1] = lay.block_half_sizes
-        # A block's inertia (and the solver's per-body and per-dof weights derived from it) follows
-        # its scene's size, as MuJoCo's compiler gives it from the box; taken from each scene's
-        # native model.
-        natives = [self.mj_model_for(s) for s in layouts.SCENES]
-        body_inertia = np.stack([n.body_inertia for n in natives])
-        body_invweight0 = np.stack([n.body_invweight0 for n in natives])
-        dof_invweight0 = np.stack([n.dof_invweight0 for n in natives])
         self._layouts = all_layouts
         self._scene_mocap = jnp.asarray(mocap, dtype=jnp.float32)
-        self._scene_body_pos = jnp.asarray(body_pos, dtype=jnp.float32)
-        self._scene_geom_size = jnp.asarray(geom_size, dtype=jnp.float32)
-        self._scene_geom_rbound = jnp.asarray(geom_rbound, dtype=jnp.float32)
-        self._scene_geom_aabb = jnp.asarray(geom_aabb, dtype=jnp.float32)
-        self._scene_body_inertia = jnp.asarray(body_inertia, dtype=jnp.float32)
-        self._scene_body_invweight0 = jnp.asarray(body_invweight0, dtype=jnp.float32)
-        self._scene_dof_invweight0 = jnp.asarray(dof_invweight0, dtype=jnp.float32)
+        # The model fields that differ per scene, taken from each scene's native model (`mj_model_for`)
+        # so that the MJX batch and the native checks share one definition.
+        natives = [self.mj_model_for(s) for s in layouts.SCENES]
+        self._scene_model_fields = {
+            f: jnp.asarray(np.stack([getattr(n, f) for n in natives]), jnp.float32) for f in _SCENE_FIELDS
+        }
+        # mjx.Model keeps a geom's box as [centre, half extents], MjModel as one row of 6
+        self._scene_model_fields["geom_aabb"] = self._scene_model_fields["geom_aabb"].reshape(
+            4, m.ngeom, 2, 3
+        )
         self._scene_regions = jnp.asarray(np.stack([lay.regions for lay in all_layouts]), jnp.float32)
         self._scene_block_half = jnp.asarray(
             np.stack([lay.block_half_sizes for lay in all_layouts]), jnp.float32
@@ -436,15 +437,7 @@ class PlaytableEnv:
         scene's 8 cm block 2-3 cm off its middle lost its contacts and the block was flung out of the
         closed gripper, where native MuJoCo from the same state held it (docs/scenes.md).
         """
-        return self._mjx_model.replace(
-            body_pos=self._scene_body_pos[scene_id],
-            geom_size=self._scene_geom_size[scene_id],
-            geom_rbound=self._scene_geom_rbound[scene_id],
-            geom_aabb=self._scene_geom_aabb[scene_id],
-            body_inertia=self._scene_body_inertia[scene_id],
-            body_invweight0=self._scene_body_invweight0[scene_id],
-            dof_invweight0=self._scene_dof_invweight0[scene_id],
-        )
+        return self._mjx_model.replace(**{f: t[scene_id] for f, t in self._scene_model_fields.items()})
 
     # ----------------------------------------------------------------------------------------------
     # Reset

@@ -204,3 +204,35 @@ def test_chained_task_prefixes_admit_their_task():
             assert symbolic.applicable(s, task)
     assert {pre for _, pre in ect.prefixes("lift_red_block_drawer")} == {("push_into_drawer",)}
     assert all(pre[1] == "stack_block" for _, pre in ect.prefixes("unstack_block"))
+
+
+def test_expert_table_merges_later_files_over_earlier_ones(tmp_path, capsys):
+    """bench/expert_table.py: a later file's cell replaces an earlier one's, others are kept, prefix
+    tasks count attempts, a cell under the goal is bold, and a file of another benchmark is refused."""
+    import expert_table
+
+    def write(name, benchmark, per_scene):
+        path = tmp_path / name
+        path.write_text(json.dumps({"benchmark": benchmark, "per_scene": per_scene}))
+        return str(path)
+
+    cell = {"successes": 40, "episodes": 50}
+    full = {**cell, "successes": 50}
+    old = write("old.json", "expert_tasks", {"A": {"open_drawer": cell, "close_drawer": full}})
+    new = write("new.json", "expert_tasks", {"A": {"open_drawer": {"successes": 49, "episodes": 50}}})
+    chained = write("chained.json", "expert_chained_tasks",
+                    {"B": {"stack_block": {"successes": 40, "attempts": 48, "chains": 50}}})  # fmt: skip
+    cells = expert_table.merge([old, new, chained])
+    assert cells["A"]["open_drawer"] == {"successes": 49, "n": 50, "source": "new.json"}
+    assert cells["A"]["close_drawer"]["source"] == "old.json"
+    assert cells["B"]["stack_block"]["n"] == 48
+    out = tmp_path / "merged.json"
+    assert expert_table.main([old, new, chained, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| open_drawer | 49/50 | - | - | - |" in printed
+    assert "| stack_block | - | **40/48** | - | - |" in printed
+    summary = json.loads(out.read_text())["summary"]
+    assert (summary["cells"], summary["successes"], summary["n"]) == (3, 139, 148)
+    assert summary["below"] == [["stack_block", "B", "40/48"]]
+    with pytest.raises(SystemExit, match="not an expert_tasks"):
+        expert_table.merge([write("other.json", "physics", {})])

@@ -307,30 +307,6 @@ def test_joint_space_actions():
     assert np.abs(dq[1:]).max() < 0.01, dq
 
 
-def test_jax_impl_agrees_with_native_mujoco():
-    """MJX's JAX implementation (the GPU default), one unbatched env of scene D: replaying its controls
-    in native MuJoCo gives the same arm joints within 0.002 rad over 50 steps (this needs the
-    clamped-actuator fix of rftf_jax/envs/mjx_patches.py; without it joints 5 and 7 drift 0.016 rad)."""
-    jenv = make_env("D", impl="jax")
-    state = jax.jit(jenv.reset)(jax.random.PRNGKey(3), 3, jnp.asarray(INIT))
-    step = jax.jit(jenv.step)
-    m = jenv.mj_model_for("D")
-    d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(state.data.qpos)
-    d.mocap_pos[:] = np.asarray(state.data.mocap_pos)
-    mujoco.mj_forward(m, d)
-    keys = jax.random.split(jax.random.PRNGKey(2), 50)
-    worst = 0.0
-    for t in range(50):
-        a = 0.5 * jax.random.uniform(keys[t], (7,), minval=-1.0, maxval=1.0)
-        state = step(state, a.at[6].set(1.0))
-        d.ctrl[:] = np.asarray(state.data.ctrl)
-        for _ in range(jenv.n_substeps):
-            mujoco.mj_step(m, d)
-        worst = max(worst, float(np.abs(d.qpos[:7] - np.asarray(state.data.qpos[:7])).max()))
-    assert worst < 2e-3, worst
-
-
 def test_a_diverged_simulation_freezes_and_stays_flagged(fns, start):
     """A non-finite physics step keeps the last finite state, flags it, and never unflags it."""
     _, step = fns

@@ -49,6 +49,14 @@ def start(fns):
     return reset(jax.random.split(jax.random.PRNGKey(0), B), SCENE_IDS, jnp.asarray(INIT))
 
 
+def grasp_schedule(block0, t):
+    """The test grasp of blocks at block0 [..., 3] at control step t: hover 10 cm above them until
+    step 40, go down, close the gripper from step 70, lift 12 cm from step 85. Returns (goal, grip)."""
+    goal = jnp.where(t < 40, block0 + jnp.array([0.0, 0.0, 0.1]), block0)
+    goal = jnp.where(t >= 85, block0 + jnp.array([0.0, 0.0, 0.12]), goal)
+    return goal, jnp.where(t >= 70, -1.0, 1.0)
+
+
 def run(step, state, policy, n):
     """Steps `policy(state, t) -> [B, A]` for n control steps; returns the states after each step."""
     policy = jax.jit(policy)
@@ -255,9 +263,7 @@ def test_squeezed_block_is_lifted_and_held(fns, start):
     yaw = jax.vmap(scripted.grasp_yaw)(start.info.block_euler[:, 0, 2], start.target_euler[:, 2])
 
     def policy(state, t):
-        goal = jnp.where(t < 40, block0 + jnp.array([0.0, 0.0, 0.1]), block0)
-        goal = jnp.where(t >= 85, block0 + jnp.array([0.0, 0.0, 0.12]), goal)
-        grip = jnp.where(t >= 70, -1.0, 1.0)
+        goal, grip = grasp_schedule(block0, t)
         return jax.vmap(scripted.servo_action, in_axes=(0, 0, 0, None))(state, goal, yaw, grip)
 
     states = run(step, start, policy, 115 + 60)

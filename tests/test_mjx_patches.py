@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
-from test_env import INIT
+from test_env import INIT, grasp_schedule
 
 from rftf_jax.envs import make_env, mjx_patches, scripted
 
@@ -139,9 +139,8 @@ def test_jax_impl_grasps_lifts_and_holds_as_native_does(jax_env):
 
     @jax.jit
     def policy(state, t):
-        goal = jnp.where(t < 40, block0 + jnp.array([0.0, 0.0, 0.1]), block0)
-        goal = jnp.where(t >= 85, block0 + jnp.array([0.0, 0.0, 0.12]), goal)
-        return scripted.servo_action(state, goal, yaw, jnp.where(t >= 70, -1.0, 1.0))
+        goal, grip = grasp_schedule(block0, t)
+        return scripted.servo_action(state, goal, yaw, grip)
 
     m, d = _native_from(jenv, state.data)
     red = m.body("block_red").id

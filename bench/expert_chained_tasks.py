@@ -54,6 +54,34 @@ def prefixes(task: str, max_len: int = 2) -> list[tuple[int, tuple[str, ...]]]:
     raise ValueError(f"no prefix of at most {max_len} tasks admits {task}")
 
 
+def sample_chains(task_names, scenes: str, episodes: int, seed: int):
+    """The benchmark's chains for these arguments, in its order: (rows, tasks [N, 5], lengths [N]),
+    rows[k] = (scene letter, task, prefix, initial code row [8]). The same arguments give the same
+    chains (what `expert_trace.py` relies on to follow one of them)."""
+    import numpy as np
+
+    from rftf_jax import evaluate
+    from rftf_jax.tasks import symbolic
+
+    rng = np.random.default_rng(seed)
+    codes0 = symbolic.initial_state_codes()
+    rows = []
+    for task in task_names:
+        cands = prefixes(task)
+        for s in scenes:
+            for j in rng.integers(len(cands), size=episodes):
+                i, pre = cands[j]
+                rows.append((s, task, pre, codes0[i]))
+    n_chain = evaluate.CHAIN_LENGTH
+    tasks = np.zeros((len(rows), n_chain), np.int32)
+    lengths = np.zeros(len(rows), np.int32)
+    for r, (_, task, pre, _) in enumerate(rows):
+        seq = [symbolic.TASK_IDS[t] for t in (*pre, task)]
+        tasks[r] = seq + [seq[-1]] * (n_chain - len(seq))
+        lengths[r] = len(seq)
+    return rows, tasks, lengths
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=50, help="chains per task and scene")
@@ -74,26 +102,10 @@ def main(argv=None) -> int:
     from rftf_jax import evaluate, experts, jaxcache
     from rftf_jax.envs import make_env
     from rftf_jax.envs.playtable import PlaytableEnv
-    from rftf_jax.tasks import symbolic
 
     jaxcache.enable()
     benchlib.check_scenes(p, args.scenes)
-    rng = np.random.default_rng(args.seed)
-    codes0 = symbolic.initial_state_codes()
-    rows = []  # (scene letter, task, prefix, code row)
-    for task in args.tasks:
-        cands = prefixes(task)
-        for s in args.scenes:
-            for j in rng.integers(len(cands), size=args.episodes):
-                i, pre = cands[j]
-                rows.append((s, task, pre, codes0[i]))
-    n_chain = evaluate.CHAIN_LENGTH
-    tasks = np.zeros((len(rows), n_chain), np.int32)
-    lengths = np.zeros(len(rows), np.int32)
-    for r, (_, task, pre, _) in enumerate(rows):
-        seq = [symbolic.TASK_IDS[t] for t in (*pre, task)]
-        tasks[r] = seq + [seq[-1]] * (n_chain - len(seq))
-        lengths[r] = len(seq)
+    rows, tasks, lengths = sample_chains(args.tasks, args.scenes, args.episodes, args.seed)
     scene_ids = jnp.asarray([PlaytableEnv.scene_id(s) for s, *_ in rows], jnp.int32)
     codes = jnp.asarray(np.stack([c for *_, c in rows]), jnp.int32)
     env = make_env(args.scenes, impl=args.impl, batch=len(rows))
@@ -121,6 +133,8 @@ def main(argv=None) -> int:
                 "prefix_rate": float(tried.mean()),
                 "diverged": int(diverged[m].sum()),
                 "prefixes": sorted({"+".join(rows[k][2]) for k in np.flatnonzero(m)}),
+                # chain indices (the order `expert_trace.py --only` takes) of the task's misses
+                "missed": np.flatnonzero(m)[tried & ~won].tolist(),
             }
     result = {
         "benchmark": "expert_chained_tasks",

@@ -120,13 +120,8 @@ def make_evaluator(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, max_step
     return run_chains
 
 
-def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int = MAX_STEPS):
-    """Like `make_evaluator`, with the parameters as an argument: policy_fn(params) -> (init, act) is
-    called inside the trace, so every checkpoint of one architecture shares one compilation.
-
-    Returns run(params, key, scene_ids [N], init_codes [N, 8], tasks [N, 5], progress=False) ->
-    completed [N] int32.
-    """
+def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
+    """(begin, one_step): the jitted batched start of N chains and the per-chain step (unbatched)."""
     eval_ids, eval_counts = (jnp.asarray(x) for x in instructions.phrasing_index("eval"))
 
     def start(params, key, scene_id, codes, tasks, length, phrasings):
@@ -176,6 +171,37 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
         env.check_batch(scene_ids.shape[0])
         fn = jax.vmap(start, in_axes=(None, 0, 0, 0, 0, 0, 0))
         return fn(params, keys, scene_ids, codes, tasks, lengths, phrasings)
+
+    return begin, one_step
+
+
+def make_chain_stepper(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int = MAX_STEPS):
+    """The evaluator's parts, one control step per call, for tracing chains step by step (e.g.
+    `bench/expert_trace.py`); the same functions as `make_chain_evaluator` runs in its chunks.
+
+    Returns (begin, step):
+      begin(params, keys [N, 2], scene_ids [N], init_codes [N, 8], tasks [N, 5], lengths [N],
+        phrasings [N, 5]) -> ChainState [N] (settled reset, as the evaluator starts);
+      step(params, chain_state, key) -> ChainState [N], one control step of every chain.
+    """
+    begin, one_step = _chain_fns(env, policy_fn, max_steps)
+
+    @jax.jit
+    def step(params, cs: ChainState, key) -> ChainState:
+        keys = jax.random.split(key, cs.index.shape[0])
+        return jax.vmap(one_step, in_axes=(None, 0, 0))(params, cs, keys)
+
+    return begin, step
+
+
+def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int = MAX_STEPS):
+    """Like `make_evaluator`, with the parameters as an argument: policy_fn(params) -> (init, act) is
+    called inside the trace, so every checkpoint of one architecture shares one compilation.
+
+    Returns run(params, key, scene_ids [N], init_codes [N, 8], tasks [N, 5], progress=False) ->
+    completed [N] int32.
+    """
+    begin, one_step = _chain_fns(env, policy_fn, max_steps)
 
     @functools.partial(jax.jit, donate_argnums=1)
     def chunk(params, cs: ChainState, key) -> ChainState:

@@ -140,6 +140,13 @@ SHELF_TILT = 0.6
 # session 16): they are chosen only when clearer of the other blocks by SHELF_FAR_PENALTY (m).
 SHELF_PLACE_REACH = 0.79
 SHELF_FAR_PENALTY = 0.05
+# A vertical hand carrying a block stops ~0.77 m from the arm's base in the plane (tcp at z 0.53-0.6).
+# A stack base beyond that stalled the carry at the edge of the reach, where the block crept along the
+# pads and out of them (C, D: bases at 0.78-0.79 m; docs/experts.md, session 22). The goal is pulled
+# back towards the arm to STACK_REACH, by no more than keeps the top block's centre STACK_EDGE_MARGIN
+# inside the base's top face.
+STACK_REACH = 0.755
+STACK_EDGE_MARGIN = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -481,6 +488,20 @@ def _first(mask, score=None):
     return jnp.argmax(jnp.where(mask, score, -1e9))
 
 
+def _stack_pull_back(base_pos, base_half, base_yaw):
+    """[2] xy shift of a stack goal above a base block at `base_pos` ([3]; half extents [3], yaw [])
+    that brings it within STACK_REACH of the arm's base: towards the arm, at most as far as the ray
+    from the base's centre runs inside its top face, less STACK_EDGE_MARGIN."""
+    radial = base_pos[:2] - jnp.asarray(ROBOT_BASE_XY)
+    dist = jnp.linalg.norm(radial)
+    u = radial / jnp.maximum(dist, 1e-6)
+    c, s = jnp.cos(base_yaw), jnp.sin(base_yaw)
+    u_local = jnp.abs(jnp.stack([c * u[0] + s * u[1], -s * u[0] + c * u[1]]))
+    inside = jnp.min(base_half[:2] / jnp.maximum(u_local, 1e-6))
+    pull = jnp.clip(dist - STACK_REACH, 0.0, jnp.maximum(inside - STACK_EDGE_MARGIN, 0.0))
+    return -u * pull
+
+
 def expert_init(
     key: jax.Array, task_id: jax.Array, env_state: EnvState, config: ExpertConfig = ExpertConfig()
 ):
@@ -568,6 +589,7 @@ def expert_init(
         [drawer_handle[0], 0.5 * (drawer_handle[1] + 0.06 - 0.245), drawer_bottom_top + half[block, 2]]
     )
     stack_goal = pos[base] + jnp.array([0.0, 0.0, BLOCK_HEIGHT])
+    stack_goal = stack_goal.at[:2].add(_stack_pull_back(pos[base], half[base], yaw_b[base]))
     table_dx = jnp.where(b_pos[0] > 0.12, -0.11, 0.11)
     unstack_goal = jnp.stack([b_pos[0] + table_dx, b_pos[1], layouts.TABLE_TOP_Z + half[block, 2]])
     place_goal = jnp.select(

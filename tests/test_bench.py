@@ -206,6 +206,28 @@ def test_chained_task_prefixes_admit_their_task():
     assert all(pre[1] == "stack_block" for _, pre in ect.prefixes("unstack_block"))
 
 
+def test_chained_samples_repeat_for_the_same_arguments():
+    """bench/expert_chained_tasks.py's chains are a function of (tasks, scenes, episodes, seed), which
+    bench/expert_trace.py relies on to follow the benchmark's chains; each one's tasks are its prefix,
+    then its task, then the task repeated to the chain's length."""
+    import expert_chained_tasks as ect
+    import numpy as np
+
+    from rftf_jax.tasks import symbolic
+
+    args = (["stack_block", "place_in_drawer"], "CD", 3, 7)
+    rows, tasks, lengths = ect.sample_chains(*args)
+    rows2, tasks2, lengths2 = ect.sample_chains(*args)
+    np.testing.assert_array_equal(tasks, tasks2)
+    np.testing.assert_array_equal(lengths, lengths2)
+    assert [(s, t, p) for s, t, p, _ in rows] == [(s, t, p) for s, t, p, _ in rows2]
+    assert [r[:2] for r in rows] == [(s, t) for t in args[0] for s in "CD" for _ in range(3)]
+    for (_, task, pre, _), seq, n in zip(rows, tasks, lengths, strict=True):
+        assert n == len(pre) + 1
+        assert [symbolic.TASK_NAMES[i] for i in seq[:n]] == [*pre, task]
+        assert (seq[n:] == symbolic.TASK_IDS[task]).all()
+
+
 def test_expert_table_merges_later_files_over_earlier_ones(tmp_path, capsys):
     """bench/expert_table.py: a later file's cell replaces an earlier one's, others are kept, prefix
     tasks count attempts, a cell under the goal is bold, and a file of another benchmark is refused."""

@@ -65,18 +65,28 @@ def completed():
     again = np.asarray(run(jax.random.PRNGKey(0), *args))
     # the same chains cut to lengths 2, 0 (padding) and 1 (single-task evaluation)
     short = np.asarray(run(jax.random.PRNGKey(0), *args, lengths=jnp.asarray([2, 0, 1], jnp.int32)))
-    return first, again, np.asarray(tasks), short
+    # their first subtasks one control step at a time (bench/expert_trace.py), from the per-chain keys
+    # the evaluator derives from its key, against the evaluator on the same one-subtask chains
+    one = jnp.ones(3, jnp.int32)
+    single = np.asarray(run(jax.random.PRNGKey(0), *args, lengths=one))
+    begin, step = evaluate.make_chain_stepper(env, lambda _: (press_init, periodic_press), MAX_STEPS)
+    keys = jax.random.split(jax.random.split(jax.random.PRNGKey(0))[0], 3)
+    cs = begin((), keys, *args, one, jnp.full((3, 5), -1, jnp.int32))
+    for t in range(MAX_STEPS):
+        cs = step((), cs, jax.random.PRNGKey(t))
+    stepped = (single, np.asarray(cs.index), np.asarray(cs.done))
+    return first, again, np.asarray(tasks), short, stepped
 
 
 def test_chains_advance_on_success_and_stop_on_failure(completed):
-    done, _, _, _ = completed
+    done, _, _, _, _ = completed
     # on, off, on succeed, open_drawer times out; open_drawer fails at once; the second
     # turn_on_led starts with the LED on, so it can never fire
     assert done.tolist() == [3, 0, 1]
 
 
 def test_same_seed_same_numbers(completed):
-    done, again, tasks, _ = completed
+    done, again, tasks, _, _ = completed
     np.testing.assert_array_equal(done, again)
     out = evaluate.summarize(done, tasks)
     assert out["L1"] == pytest.approx(2 / 3) and out["L3"] == pytest.approx(1 / 3)
@@ -84,8 +94,16 @@ def test_same_seed_same_numbers(completed):
 
 
 def test_chain_lengths_end_chains_early(completed):
-    _, _, _, short = completed
+    _, _, _, short, _ = completed
     assert short.tolist() == [2, 0, 1]
+
+
+def test_the_stepper_ends_each_chain_where_the_evaluator_does(completed):
+    """`make_chain_stepper`, stepped by hand, agrees with the evaluator it shares its parts with."""
+    *_, (single, index, ended) = completed
+    assert single.tolist() == [1, 0, 1]  # as test_chains_advance_on_success_and_stop_on_failure's firsts
+    np.testing.assert_array_equal(index, single)
+    assert ended.all()
 
 
 def test_single_task_chains_pad_to_one_batch():

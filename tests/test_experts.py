@@ -394,6 +394,45 @@ def test_a_block_lifted_with_the_hand_leaned_is_carried_leaned(fns):
     np.testing.assert_allclose(np.asarray(es.pitch), [lean[0], lean[1], 0.0, 0.0], atol=1e-6)
 
 
+def test_a_stack_base_beyond_the_reach_pulls_the_goal_towards_the_arm(fns):
+    """A base block farther than STACK_REACH from the arm's base: the stack goal (and the carry above
+    it) moves towards the arm, to STACK_REACH or until the top block's centre is STACK_EDGE_MARGIN
+    inside the base's top face. Unpulled, the carry stalled at the reach's edge and the block crept
+    out of the pads (C, D; docs/experts.md, session 22). No stepping: expert_init on states whose
+    held block and base position are set by hand."""
+    _, _, init, _, _, _ = fns
+    tid, keys, state = _settled_starts(fns, ["stack_block"] * 4)
+    contacts = np.asarray(state.info.contacts).copy()  # [4, 3 blocks, 7 surfaces]
+    contacts[:, 0] = False
+    contacts[:, 0, 0] = True  # red held; blue, the only block on the table, is the base
+    pos = np.asarray(state.info.block_pos).copy()
+    # env 0 well within the reach; 1 a traced failure's base; 2 just beyond (pulled all the way to
+    # STACK_REACH); 1 and 3 farther than the base's top face allows (pulled as far as it does)
+    for i, xy in enumerate([(0.1, -0.05), (0.336, -0.061), (0.32, -0.07), (0.45, -0.05)]):
+        pos[i, 1, :2] = xy
+    state = state.replace(info=state.info.replace(contacts=jnp.asarray(contacts), block_pos=jnp.asarray(pos)))
+    es = init(keys, tid, state)
+    np.testing.assert_array_equal(np.asarray(es.block), 0)
+    goal = np.asarray(es.refs[:, experts.GOAL_A, :2])
+    np.testing.assert_allclose(np.asarray(es.refs[:, experts.GOAL_B, :2]), goal, atol=1e-6)
+    base_xy, arm = pos[:, 1, :2], np.asarray(experts.ROBOT_BASE_XY)
+    r_base = np.linalg.norm(base_xy - arm, axis=-1)
+    r_goal = np.linalg.norm(goal - arm, axis=-1)
+    shift = np.linalg.norm(goal - base_xy, axis=-1)
+    assert r_base[0] < experts.STACK_REACH and shift[0] < 1e-6, (r_base, shift)
+    assert (r_base[1:] > experts.STACK_REACH).all(), r_base
+    np.testing.assert_allclose(r_base[1:] - r_goal[1:], shift[1:], atol=1e-5)  # straight towards the arm
+    # the ray from the base's centre towards the arm leaves its top face after `inside` m
+    yaw = np.asarray(state.info.block_euler[:, 1, 2])
+    u = (arm - base_xy) / r_base[:, None]
+    u_local = np.abs(np.stack([np.cos(yaw) * u[:, 0] + np.sin(yaw) * u[:, 1],
+                               -np.sin(yaw) * u[:, 0] + np.cos(yaw) * u[:, 1]], -1))  # fmt: skip
+    inside = np.min(experts._BLOCK_HALF[SCENE_D][1, :2] / u_local, axis=-1)
+    want = np.minimum(r_base - experts.STACK_REACH, inside - experts.STACK_EDGE_MARGIN)
+    np.testing.assert_allclose(shift[1:], want[1:], atol=1e-5)
+    assert abs(r_goal[2] - experts.STACK_REACH) < 1e-5 and (r_goal[[1, 3]] > experts.STACK_REACH).all()
+
+
 def test_push_into_drawer_from_far_along_x_slides_in_two_legs(fns):
     """A block far from the drawer's x is slid along x to the drawer's x first and then over the
     table's front edge (one diagonal slide lost 6 of 16 such blocks from the pads in C and D;

@@ -55,12 +55,14 @@ def prefixes(task: str, max_len: int = 2) -> list[tuple[int, tuple[str, ...]]]:
 
 
 def sample_chains(task_names, scenes: str, episodes: int, seed: int):
-    """The benchmark's chains for these arguments, in its order: (rows, tasks [N, 5], lengths [N]),
-    rows[k] = (scene letter, task, prefix, initial code row [8]). The same arguments give the same
-    chains (what `expert_trace.py` relies on to follow one of them)."""
+    """The benchmark's chains for these arguments, in its order: (rows, scene_ids [N], codes [N, 8],
+    tasks [N, 5], lengths [N]) as numpy arrays, rows[k] = (scene letter, task, prefix, initial code
+    row [8]). The same arguments give the same chains (what `expert_trace.py` relies on to follow one
+    of them)."""
     import numpy as np
 
     from rftf_jax import evaluate
+    from rftf_jax.envs.playtable import PlaytableEnv
     from rftf_jax.tasks import symbolic
 
     rng = np.random.default_rng(seed)
@@ -79,7 +81,9 @@ def sample_chains(task_names, scenes: str, episodes: int, seed: int):
         seq = [symbolic.TASK_IDS[t] for t in (*pre, task)]
         tasks[r] = seq + [seq[-1]] * (n_chain - len(seq))
         lengths[r] = len(seq)
-    return rows, tasks, lengths
+    scene_ids = np.asarray([PlaytableEnv.scene_id(s) for s, *_ in rows], np.int32)
+    codes = np.stack([c for *_, c in rows]).astype(np.int32)
+    return rows, scene_ids, codes, tasks, lengths
 
 
 def main(argv=None) -> int:
@@ -101,19 +105,16 @@ def main(argv=None) -> int:
 
     from rftf_jax import evaluate, experts, jaxcache
     from rftf_jax.envs import make_env
-    from rftf_jax.envs.playtable import PlaytableEnv
 
     jaxcache.enable()
     benchlib.check_scenes(p, args.scenes)
-    rows, tasks, lengths = sample_chains(args.tasks, args.scenes, args.episodes, args.seed)
-    scene_ids = jnp.asarray([PlaytableEnv.scene_id(s) for s, *_ in rows], jnp.int32)
-    codes = jnp.asarray(np.stack([c for *_, c in rows]), jnp.int32)
+    rows, scene_ids, codes, tasks, lengths = sample_chains(args.tasks, args.scenes, args.episodes, args.seed)
     env = make_env(args.scenes, impl=args.impl, batch=len(rows))
     run = evaluate.make_evaluator(env, *experts.as_policy(), max_steps=args.max_steps)
     t0 = time.perf_counter()
     completed, diverged = run(
-        jax.random.PRNGKey(args.seed), scene_ids, codes, jnp.asarray(tasks), progress=True,
-        lengths=jnp.asarray(lengths), with_diverged=True,
+        jax.random.PRNGKey(args.seed), jnp.asarray(scene_ids), jnp.asarray(codes), jnp.asarray(tasks),
+        progress=True, lengths=jnp.asarray(lengths), with_diverged=True,
     )  # fmt: skip
     run_s = time.perf_counter() - t0
     completed, diverged = np.asarray(completed), np.asarray(diverged)

@@ -40,27 +40,24 @@ def main(argv=None) -> int:
 
     from rftf_jax import evaluate, experts, jaxcache
     from rftf_jax.envs import make_env
-    from rftf_jax.envs.playtable import PlaytableEnv
     from rftf_jax.tasks import rules, symbolic
 
     jaxcache.enable()
     benchlib.check_scenes(p, args.scenes)
-    rows, tasks, lengths = ect.sample_chains(args.tasks, args.scenes, args.episodes, args.seed)
-    # the per-chain reset keys exactly as the evaluator derives them from the benchmark's seed
-    k0, _ = jax.random.split(jax.random.PRNGKey(args.seed))
-    keys = jax.random.split(k0, len(rows))
+    rows, scene_ids, codes, tasks, lengths = ect.sample_chains(
+        args.tasks, args.scenes, args.episodes, args.seed
+    )
+    # the per-chain reset keys as the benchmark's evaluator derives them from its seed
+    keys, _ = evaluate.chain_keys(jax.random.PRNGKey(args.seed), len(rows))
     keep = np.arange(len(rows)) if args.only is None else np.asarray(args.only)
     if keep.min() < 0 or keep.max() >= len(rows):
         p.error(f"--only: indices must be in 0..{len(rows) - 1}")
-    rows = [rows[k] for k in keep]
-    scene_ids = jnp.asarray([PlaytableEnv.scene_id(s) for s, *_ in rows], jnp.int32)
-    codes = jnp.asarray(np.stack([c for *_, c in rows]), jnp.int32)
+    rows, tasks, lengths = [rows[k] for k in keep], tasks[keep], jnp.asarray(lengths[keep])
     env = make_env(args.scenes, impl=args.impl, batch=len(rows))
     init, act = experts.as_policy()
     begin, step = evaluate.make_chain_stepper(env, lambda prm: (init, act), args.max_steps)
-    lengths = jnp.asarray(lengths[keep])
-    cs = begin((), keys[keep], scene_ids, codes, jnp.asarray(tasks[keep]), lengths,
-               jnp.full(tasks[keep].shape, -1, jnp.int32))  # fmt: skip
+    cs = begin((), keys[keep], jnp.asarray(scene_ids[keep]), jnp.asarray(codes[keep]), jnp.asarray(tasks),
+               lengths, jnp.full(tasks.shape, -1, jnp.int32))  # fmt: skip
 
     def record(c):
         i = c.env.info
@@ -78,15 +75,16 @@ def main(argv=None) -> int:
         key, k = jax.random.split(key)
         cs = step((), cs, k)
         trace.append(jax.tree.map(np.asarray, record(cs)))
-        if t % 20 == 0 or bool(cs.done.all()):
-            print(f"\r  step {t + 1}/{limit}  ended {int(cs.done.sum())}/{len(rows)}  "
+        ended = int(trace[-1]["done"].sum())
+        if t % 20 == 0 or ended == len(rows):
+            print(f"\r  step {t + 1}/{limit}  ended {ended}/{len(rows)}  "
                   f"{time.perf_counter() - t0:.0f} s", end="", flush=True)  # fmt: skip
-        if bool(cs.done.all()):
+        if ended == len(rows):
             break
     print()
     tr = {k: np.stack([x[k] for x in trace]) for k in trace[0]}
     if args.out:
-        np.savez_compressed(args.out, keep=keep, tasks=tasks[keep], lengths=np.asarray(lengths), **tr)
+        np.savez_compressed(args.out, keep=keep, tasks=tasks, lengths=np.asarray(lengths), **tr)
         print(f"wrote {args.out}")
     names = ("red", "blue", "pink")
     for n, (s, task, pre, _) in enumerate(rows):
@@ -96,7 +94,7 @@ def main(argv=None) -> int:
         for t in range(tr["index"].shape[0]):
             cur = (int(tr["index"][t, n]), int(tr["program"][t, n]), int(tr["phase"][t, n]))
             if cur != last and not (t > 0 and tr["done"][t - 1, n]):
-                sub = symbolic.TASK_NAMES[int(tasks[keep[n], min(cur[0], evaluate.CHAIN_LENGTH - 1)])]
+                sub = symbolic.TASK_NAMES[int(tasks[n, min(cur[0], evaluate.CHAIN_LENGTH - 1)])]
                 blk = tr["blocks"][t, n]
                 print(f"  t={t:4d} {sub:24s} {experts.PROGRAM_NAMES[cur[1]]:>8s}/{cur[2]:<2d} "
                       f"tcp={np.round(tr['tcp'][t, n], 3)} w={tr['width'][t, n]:.3f} "

@@ -120,8 +120,17 @@ def make_evaluator(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, max_step
     return run_chains
 
 
+def chain_keys(key: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+    """(keys [n, 2], key): the per-chain keys (each chain's reset and phrasings) that an evaluator's
+    `run` derives from one key, and the key it goes on to step with. Passing the keys of replicas of
+    one seed's chains as `run`'s [N, 2] key reproduces that seed's evaluation inside a larger batch."""
+    k0, key = jax.random.split(key)
+    return jax.random.split(k0, n), key
+
+
 def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
-    """(begin, one_step): the jitted batched start of N chains and the per-chain step (unbatched)."""
+    """(begin, step): the jitted batched start of N chains and one control step of all N (the key
+    split into one per chain), shared by the evaluator's chunks and `make_chain_stepper`."""
     eval_ids, eval_counts = (jnp.asarray(x) for x in instructions.phrasing_index("eval"))
 
     def start(params, key, scene_id, codes, tasks, length, phrasings):
@@ -172,7 +181,11 @@ def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
         fn = jax.vmap(start, in_axes=(None, 0, 0, 0, 0, 0, 0))
         return fn(params, keys, scene_ids, codes, tasks, lengths, phrasings)
 
-    return begin, one_step
+    def step(params, cs: ChainState, key) -> ChainState:
+        keys = jax.random.split(key, cs.index.shape[0])
+        return jax.vmap(one_step, in_axes=(None, 0, 0))(params, cs, keys)
+
+    return begin, step
 
 
 def make_chain_stepper(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int = MAX_STEPS):
@@ -184,14 +197,8 @@ def make_chain_stepper(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int = 
         phrasings [N, 5]) -> ChainState [N] (settled reset, as the evaluator starts);
       step(params, chain_state, key) -> ChainState [N], one control step of every chain.
     """
-    begin, one_step = _chain_fns(env, policy_fn, max_steps)
-
-    @jax.jit
-    def step(params, cs: ChainState, key) -> ChainState:
-        keys = jax.random.split(key, cs.index.shape[0])
-        return jax.vmap(one_step, in_axes=(None, 0, 0))(params, cs, keys)
-
-    return begin, step
+    begin, step = _chain_fns(env, policy_fn, max_steps)
+    return begin, jax.jit(step)
 
 
 def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int = MAX_STEPS):
@@ -201,13 +208,12 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
     Returns run(params, key, scene_ids [N], init_codes [N, 8], tasks [N, 5], progress=False) ->
     completed [N] int32.
     """
-    begin, one_step = _chain_fns(env, policy_fn, max_steps)
+    begin, step = _chain_fns(env, policy_fn, max_steps)
 
     @functools.partial(jax.jit, donate_argnums=1)
     def chunk(params, cs: ChainState, key) -> ChainState:
         def body(c, k):
-            keys = jax.random.split(k, c.index.shape[0])
-            return jax.vmap(one_step, in_axes=(None, 0, 0))(params, c, keys), None
+            return step(params, c, k), None
 
         cs, _ = jax.lax.scan(body, cs, jax.random.split(key, max_steps))
         return cs
@@ -227,8 +233,7 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
         if key.ndim == 2:  # per-chain keys as they are
             keys, key = key, jax.random.fold_in(key[0], 1)
         else:
-            k0, key = jax.random.split(key)
-            keys = jax.random.split(k0, scene_ids.shape[0])
+            keys, key = chain_keys(key, scene_ids.shape[0])
         lengths = jnp.full(scene_ids.shape, CHAIN_LENGTH, jnp.int32) if lengths is None else lengths
         phrasings = jnp.full(tasks.shape, -1, jnp.int32) if phrasings is None else phrasings
         cs = begin(

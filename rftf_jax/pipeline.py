@@ -597,7 +597,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             tile = lambda x: jnp.concatenate([x] * reps + [x[:1].repeat(n_pad, 0)])  # noqa: E731
             keys = jnp.concatenate(
                 [
-                    jax.random.split(jax.random.split(jax.random.PRNGKey(s))[0], preset.eval_sequences)
+                    evaluate.chain_keys(jax.random.PRNGKey(s), preset.eval_sequences)[0]
                     for s in preset.eval_seeds
                 ]
                 + [jax.random.split(jax.random.PRNGKey(0), n_pad)]

@@ -216,11 +216,13 @@ def test_chained_samples_repeat_for_the_same_arguments():
     from rftf_jax.tasks import symbolic
 
     args = (["stack_block", "place_in_drawer"], "CD", 3, 7)
-    rows, tasks, lengths = ect.sample_chains(*args)
-    rows2, tasks2, lengths2 = ect.sample_chains(*args)
-    np.testing.assert_array_equal(tasks, tasks2)
-    np.testing.assert_array_equal(lengths, lengths2)
+    rows, scene_ids, codes, tasks, lengths = ect.sample_chains(*args)
+    rows2, *arrays2 = ect.sample_chains(*args)
+    for a, b in zip((scene_ids, codes, tasks, lengths), arrays2, strict=True):
+        np.testing.assert_array_equal(a, b)
     assert [(s, t, p) for s, t, p, _ in rows] == [(s, t, p) for s, t, p, _ in rows2]
+    np.testing.assert_array_equal(scene_ids, ["ABCD".index(s) for s, *_ in rows])
+    np.testing.assert_array_equal(codes, np.stack([c for *_, c in rows]))
     assert [r[:2] for r in rows] == [(s, t) for t in args[0] for s in "CD" for _ in range(3)]
     for (_, task, pre, _), seq, n in zip(rows, tasks, lengths, strict=True):
         assert n == len(pre) + 1

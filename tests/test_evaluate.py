@@ -70,7 +70,7 @@ def completed():
     one = jnp.ones(3, jnp.int32)
     single = np.asarray(run(jax.random.PRNGKey(0), *args, lengths=one))
     begin, step = evaluate.make_chain_stepper(env, lambda _: (press_init, periodic_press), MAX_STEPS)
-    keys = jax.random.split(jax.random.split(jax.random.PRNGKey(0))[0], 3)
+    keys, _ = evaluate.chain_keys(jax.random.PRNGKey(0), 3)
     cs = begin((), keys, *args, one, jnp.full((3, 5), -1, jnp.int32))
     for t in range(MAX_STEPS):
         cs = step((), cs, jax.random.PRNGKey(t))

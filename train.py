@@ -48,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--exec-noise", type=float, default=0.0, help="demos: std of the execution noise (DART; clean labels)"
     )
+    parser.add_argument(
+        "--tasks", nargs="+", default=None, help="demos, ppo: only these tasks (names; default: all)"
+    )
     parser.add_argument("--data", default=None, help="bc, value: the demonstration dataset directory")
     parser.add_argument("--steps-bc", type=int, default=None, help="bc: optimiser steps (preset's default)")
     parser.add_argument("--init", default=None, help="value, ppo: base policy (BC) checkpoint")
@@ -150,6 +153,7 @@ def _demos(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         impl=args.impl,
         expert=experts.ExpertConfig(action_noise=args.action_noise, goal_jitter=args.goal_jitter),
         exec_noise=args.exec_noise,
+        tasks=None if args.tasks is None else tuple(args.tasks),
     )
     try:
         summary = demos.generate(cfg, out, overwrite=args.overwrite)
@@ -226,7 +230,10 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         parser.error(str(err))
     if mcfg != vcfg:
         parser.error("the policy and value checkpoints were made with different model configs")
-    cfg = dataclasses.replace(pipeline.get_preset(args.preset, args.seed).ppo, dense=args.reward == "dense")
+    tasks = None if args.tasks is None else tuple(args.tasks)
+    cfg = dataclasses.replace(
+        pipeline.get_preset(args.preset, args.seed).ppo, dense=args.reward == "dense", tasks=tasks
+    )
     iterations = max(1, -(-args.episodes // cfg.num_envs))
     out = args.out or f"runs/ppo/{args.env}-{args.reward}"
     env = make_env(scenes, impl=args.impl, batch=cfg.num_envs)
@@ -235,7 +242,7 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         finetune.train_ppo(
             env, cfg, mcfg, ids, policy, value, out, iterations, seed=args.seed, mesh=args.mesh
         )
-    except ValueError as err:  # e.g. envs not divisible by the device count
+    except ValueError as err:  # e.g. envs not divisible by the device count, an unknown task
         parser.error(str(err))
     return 0
 

@@ -22,13 +22,13 @@ T_START = time.perf_counter()
 import argparse  # noqa: E402
 import contextlib  # noqa: E402
 import dataclasses  # noqa: E402
-import inspect  # noqa: E402
 import io  # noqa: E402
 import re  # noqa: E402
 import sys  # noqa: E402
 
 import benchlib  # noqa: E402  (puts the repo root on sys.path)
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 GOAL_S = 60.0
@@ -44,13 +44,6 @@ def _find_jitted(fn, names=("begin", "chunk"), depth=3) -> dict:
         elif callable(obj) and hasattr(obj, "__code__") and depth > 0:
             found = {**_find_jitted(obj, names, depth - 1), **found}
     return found
-
-
-def _takes_params(jitted) -> bool:
-    try:
-        return next(iter(inspect.signature(jitted).parameters)) == "params"
-    except (TypeError, ValueError, StopIteration):
-        return False
 
 
 def _run_counting_chunks(run, lead, key, setups, max_steps):
@@ -118,13 +111,15 @@ def main(argv=None) -> int:
         inner = _find_jitted(run)
         begin, chunk = inner.get("begin"), inner.get("chunk")
         if begin is not None and chunk is not None:
-            # the same arguments as run() gives them (evaluate.py), so its calls find these programs
-            k0, k_rest = jax.random.split(key)
-            b_lead = lead if _takes_params(begin) else ()
-            c_lead = lead if _takes_params(chunk) else ()
-            begin_c = begin.lower(*b_lead, k0, *setups).compile()
-            cs = begin_c(*b_lead, k0, *setups)
-            chunk_c = chunk.lower(*c_lead, cs, jax.random.split(k_rest)[1]).compile()
+            # the same arguments as run() gives them (evaluate.py), so its calls find these programs;
+            # make_evaluator's run passes () as the parameters
+            prm = lead[0] if lead else ()
+            keys, k_rest = evaluate.chain_keys(key, setups[0].shape[0])
+            lengths = jnp.full(setups[0].shape, evaluate.CHAIN_LENGTH, jnp.int32)
+            phrasings = jnp.full(setups[2].shape, -1, jnp.int32)
+            begin_c = begin.lower(prm, keys, *setups, lengths, phrasings).compile()
+            cs = begin_c(prm, keys, *setups, lengths, phrasings)
+            chunk_c = chunk.lower(prm, cs, jax.random.split(k_rest)[1]).compile()
             compile_info = {
                 "precompiled": True,
                 "memory_planned": {

@@ -183,14 +183,7 @@ def sample_setups(key: jax.Array, n: int, scene_ids: jax.Array, chains: bool = T
     return scenes.astype(jnp.int32), codes[state_idx], task, phrasing, pre.astype(jnp.int32)
 
 
-def task_mask(tasks: tuple[str, ...] | None) -> np.ndarray | None:
-    """[num_tasks] bool for `DemoConfig.tasks` (None stays None); unknown names raise ValueError."""
-    if tasks is None:
-        return None
-    unknown = [t for t in tasks if t not in symbolic.TASK_IDS]
-    if unknown or not tasks:
-        raise ValueError(f"unknown tasks {unknown}" if unknown else "tasks must not be empty")
-    return np.isin(np.arange(symbolic.NUM_TASKS), [symbolic.TASK_IDS[t] for t in tasks])
+task_mask = symbolic.task_mask  # DemoConfig.tasks -> [num_tasks] bool (None stays None)
 
 
 def prefix_class(prefix: np.ndarray) -> np.ndarray:

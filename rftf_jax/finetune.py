@@ -45,6 +45,8 @@ class FinetuneConfig:
     epochs, minibatches: PPO passes over an iteration's steps and minibatches per pass.
     kl_coef, kl_target: initial KL coefficient and the adaptive target.
     dense: shaped rewards (True) or the sparse ablation (rewards 0, A = eta * I).
+    tasks: fine-tune on these tasks only (names; None: every task applicable at reset), e.g. the
+      tasks a small base policy was trained on.
     """
 
     num_envs: int = 64
@@ -60,6 +62,7 @@ class FinetuneConfig:
     kl_coef: float = 0.1
     kl_target: float = 0.01
     dense: bool = True
+    tasks: tuple[str, ...] | None = None
 
 
 @struct.dataclass
@@ -119,7 +122,12 @@ def make_train_iteration(
     table = jnp.asarray(instructions.embedding_table())
     phr_ids, phr_counts = (jnp.asarray(x) for x in instructions.phrasing_index("train"))
     codes = jnp.asarray(symbolic.initial_state_codes())
-    applicable = jnp.asarray(symbolic.initial_applicability_table())
+    applicable = symbolic.initial_applicability_table()
+    if cfg.tasks is not None:
+        applicable = applicable & symbolic.task_mask(cfg.tasks)[None, :]
+        if not applicable.any():
+            raise ValueError(f"none of the tasks {list(cfg.tasks)} is applicable at reset")
+    applicable = jnp.asarray(applicable)
     weights = scene_weights(scene_ids)
     n_steps = cfg.num_envs * cfg.horizon
     if n_steps % cfg.minibatches:

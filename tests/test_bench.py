@@ -146,6 +146,22 @@ def test_finetune_budget_runs_its_ahead_of_time_iteration(tmp_path):
     assert result["env_steps"] >= 2 and result["end_to_end_s"] > 0
 
 
+def test_eval_chains_precompiles_the_evaluator_it_runs(tmp_path):
+    """bench/eval_chains.py at 2 chains x 3 steps with the tiny network: the ahead-of-time compiled
+    start and chunk take the arguments the evaluator's run gives them (this broke on the GPU once,
+    when the start program began taking per-chain keys, lengths and phrasings)."""
+    import subprocess
+
+    out = tmp_path / "eval.json"
+    argv = ["--tiny", "--num-sequences", "2", "--max-steps", "3", "--out", str(out)]
+    done = subprocess.run([sys.executable, str(BENCH / "eval_chains.py"), *argv],
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert result["compile"]["precompiled"] is True
+    assert result["results"]["avg_len"] == 0.0
+
+
 def test_expert_chains_reports_every_failure(tmp_path):
     """bench/expert_chains.py at 2 chains x 3 steps a subtask: nothing can succeed that fast, so each
     chain fails its first subtask, and each failure is reported with the state it failed in."""

@@ -125,3 +125,16 @@ def test_scene_set_and_reward_do_not_change_the_program():
     np.testing.assert_allclose(finetune.scene_weights([0, 1, 2]), [1 / 3, 1 / 3, 1 / 3, 0])
     with pytest.raises(ValueError):
         finetune.scene_weights([4])
+
+
+def test_tasks_not_applicable_at_reset_are_refused():
+    """`FinetuneConfig.tasks` masks the reset's (state, task) table: a task no reset state admits (a
+    chained task) leaves nothing to draw, which is an error when the iteration is built."""
+    import dataclasses
+
+    env = make_env("D")
+    finetune.make_train_iteration(env, dataclasses.replace(CFG, tasks=("open_drawer",)), MCFG, [3])
+    with pytest.raises(ValueError, match="applicable at reset"):
+        finetune.make_train_iteration(env, dataclasses.replace(CFG, tasks=("stack_block",)), MCFG, [3])
+    with pytest.raises(ValueError, match="unknown tasks"):
+        finetune.make_train_iteration(env, dataclasses.replace(CFG, tasks=("open_the_fridge",)), MCFG, [3])

@@ -240,3 +240,21 @@ def test_sampler_rejects_mismatched_shapes():
         S.sample_task_pairs(
             jax.random.key(0), 4, S.initial_state_codes()[:10], S.initial_applicability_table()
         )
+
+
+def test_task_mask_keeps_the_sampled_pairs_to_its_tasks():
+    """The mask that `DemoConfig.tasks` and `FinetuneConfig.tasks` apply to the applicability table:
+    sampled (state, task) pairs then name only those tasks, each from a state that admits it."""
+    chosen = ("open_drawer", "lift_red_block_table")
+    mask = S.task_mask(chosen)
+    assert mask.shape == (S.NUM_TASKS,) and mask.sum() == 2
+    table = S.initial_applicability_table()
+    masked = np.asarray(table & mask[None, :])
+    idx, task = S.sample_task_pairs(jax.random.PRNGKey(3), 256, np.asarray(S.initial_state_codes()), masked)
+    assert {S.TASK_NAMES[t] for t in np.asarray(task)} == set(chosen)
+    assert table[np.asarray(idx), np.asarray(task)].all()
+    assert S.task_mask(None) is None
+    with pytest.raises(ValueError, match="unknown tasks"):
+        S.task_mask(("open_the_fridge",))
+    with pytest.raises(ValueError, match="must not be empty"):
+        S.task_mask(())

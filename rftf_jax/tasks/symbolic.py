@@ -433,6 +433,17 @@ def initial_applicability_table() -> np.ndarray:
     return table
 
 
+def task_mask(tasks: tuple[str, ...] | None) -> np.ndarray | None:
+    """[NUM_TASKS] bool, True for the named tasks (None stays None: every task); unknown names or an
+    empty tuple raise ValueError."""
+    if tasks is None:
+        return None
+    unknown = [t for t in tasks if t not in TASK_IDS]
+    if unknown or not tasks:
+        raise ValueError(f"unknown tasks {unknown}" if unknown else "tasks must not be empty")
+    return np.isin(np.arange(NUM_TASKS), [TASK_IDS[t] for t in tasks])
+
+
 @functools.partial(jax.jit, static_argnames=("n",))
 def sample_task_pairs(
     key: jax.Array, n: int, states_codes: jax.Array, table: jax.Array

@@ -276,3 +276,21 @@ def test_expert_table_merges_later_files_over_earlier_ones(tmp_path, capsys):
     assert summary["below"] == [["stack_block", "B", "40/48"]]
     with pytest.raises(SystemExit, match="not an expert_tasks"):
         expert_table.merge([write("other.json", "physics", {})])
+
+
+@pytest.mark.parametrize(
+    "script, argv, message",
+    [
+        ("task_eval", ["--checkpoint", "/nonexistent/bc"], "no config.json"),
+        ("task_eval", ["--checkpoint", "/nonexistent/bc", "--env", "E"], "scene"),
+        ("rftf_check", ["--stage", "report", "--tasks", "open_the_fridge"], "unknown tasks"),
+    ],
+)
+def test_small_checks_refuse_bad_input_before_any_work(script, argv, message, capsys):
+    """The closed-loop benches stop at a bad checkpoint, scene or task name with the reason (argparse's
+    exit status 2), before building an environment."""
+    module = __import__(script)
+    with pytest.raises(SystemExit) as exit_info:
+        module.main(argv)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err

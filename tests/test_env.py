@@ -371,3 +371,31 @@ def test_warp_batches_beyond_the_contact_buffer_are_refused():
         )
     # make_env(batch=n) is how the CLIs size the buffer for the batch they will step
     make_env("D", impl="warp", config=EnvConfig(warp_max_envs=2), batch=3).check_batch(3)
+
+
+def test_replay_puts_the_recorded_frame_back(env, start):
+    """`replay.frame_qpos` turns a frame's observations into a native MuJoCo state of its scene that
+    reproduces them: the tcp, the blocks' positions and orientations, the fixtures (the kinematic
+    replay of a recorded episode); and, where an OpenGL context is available, it renders."""
+    from rftf_jax import replay
+    from rftf_jax.envs import controller
+
+    robot_obs, scene_obs = np.asarray(start.obs.robot_obs), np.asarray(start.obs.scene_obs)
+    qpos = replay.frame_qpos(env, robot_obs, scene_obs)
+    for i, scene in enumerate(SCENES):
+        m = env.mj_model_for(scene)
+        d = mujoco.MjData(m)
+        d.qpos[:] = qpos[i]
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(d.site_xpos[env._tcp_site], robot_obs[i, :3], atol=1e-4)
+        np.testing.assert_allclose(d.xpos[env._block_body], scene_obs[i, 6:].reshape(3, 6)[:, :3], atol=1e-5)
+        euler = np.stack([np.asarray(controller.quat_to_euler(q)) for q in d.xquat[env._block_body]])
+        np.testing.assert_allclose(euler, scene_obs[i, 6:].reshape(3, 6)[:, 3:], atol=1e-4)
+        np.testing.assert_allclose(d.qpos[env._fixture_qadr], scene_obs[i, :4], atol=1e-6)
+    with pytest.raises(ValueError, match="expected robot_obs"):
+        replay.frame_qpos(env, robot_obs[:, :7], scene_obs)
+    try:
+        frames = replay.render(env.mj_model_for("A"), qpos[:1], width=32, height=24)
+    except Exception as err:  # no OpenGL context on this machine (MUJOCO_GL unset or unusable)
+        pytest.skip(f"rendering unavailable: {err}")
+    assert frames.shape == (1, 24, 32, 3) and frames.dtype == np.uint8 and frames.std() > 0

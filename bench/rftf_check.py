@@ -15,6 +15,9 @@ Every stage reuses what <out-dir> already holds for the same settings (the datas
 which resume, and the per-policy evaluations), so the stages can run in separate processes, one a
 core. The fine-tuning draws only the chosen tasks (`FinetuneConfig.tasks`), with fine-tuning
 phrasings; the evaluation setups are the same draw for every policy, so the comparison is paired.
+A fine-tuning run with other PPO settings (--lr, --iterations, --num-envs, --epochs, --minibatches)
+gets its own name (ppo-dense-iterations6-lr0.001) beside the default ones, sharing the base stage;
+`--stage report` lists them all.
 """
 
 from __future__ import annotations

@@ -26,6 +26,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-sequences", type=int, default=1000)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--max-steps", type=int, default=360, help="steps allowed per subtask")
+    p.add_argument(
+        "--sample",
+        action="store_true",
+        help="draw the policy's actions from its distribution (default: greedy, as CALVIN's policies act)",
+    )
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--show-chains", type=int, default=0, help="only print the first N chains and exit")
     p.add_argument("--out", default=None, help="write the results as JSON here")
@@ -46,13 +51,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not args.expert and args.checkpoint is None:
         p.error("choose --expert or --checkpoint")
+    if args.expert and args.sample:
+        p.error("--sample applies to a policy checkpoint, not to the expert")
     if args.checkpoint is not None:
         if not os.path.isdir(args.checkpoint):
             p.error(f"checkpoint directory not found: {args.checkpoint}")
         from rftf_jax import bc
 
         try:
-            init, act = bc.greedy_policy(*bc.load_policy(args.checkpoint))
+            init, act = bc.policy(*bc.load_policy(args.checkpoint), sample=args.sample)
         except (FileNotFoundError, ValueError, KeyError) as err:
             p.error(f"cannot load a policy from {args.checkpoint}: {err}")
     else:
@@ -99,6 +106,7 @@ def _result(args, env, per_seed: dict, keys: list[str]) -> dict:
         "scene": args.env,
         "num_sequences": args.num_sequences,
         "max_steps": args.max_steps,
+        "actions": "sampled" if args.sample else "greedy",
         "impl": env.impl,
         "device": str(jax.devices()[0].device_kind),
         "seeds": list(args.seeds),

@@ -9,6 +9,8 @@
   value   train the value model on a dataset's successful episodes (--data), checkpoints in --out.
   ppo     RFTF fine-tuning of a BC policy (--init) with a value model (--value) in --env; --reward sparse
           for the ablation.
+  report  the summary (summary.md, summary.json, figures) of the steps a `--stage all` run has finished
+          so far (--out, default results/<preset>), the rest marked 'not run'; runs nothing.
 
 Without --data / --init / --value, the single stages read what `--stage all` (or the stages before) wrote
 under results/<preset>/: demos/ABC, bc, value.
@@ -21,7 +23,7 @@ import os
 import sys
 from pathlib import Path
 
-STAGES = ("all", "scenes", "demos", "bc", "value", "ppo")
+STAGES = ("all", "scenes", "demos", "bc", "value", "ppo", "report")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,6 +98,14 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.stage == "all":
         return _all(parser, args)
+    if args.stage == "report":
+        from rftf_jax import pipeline
+
+        try:
+            pipeline.report(args.out or results)
+        except FileNotFoundError as err:
+            parser.error(str(err))
+        return 0
 
     if args.stage == "demos":
         return _demos(parser, args)

@@ -52,7 +52,6 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
 
     import jax
-    import numpy as np
 
     from rftf_jax import bc, data, demos, evaluate, experts, jaxcache, models
     from rftf_jax.envs import PlaytableEnv, layouts, make_env
@@ -115,9 +114,10 @@ def main(argv=None) -> int:
             jax.random.PRNGKey(bc_seed + 5), args.eval_episodes,
             [PlaytableEnv.scene_id(s) for s in eval_scenes], task_ids, split=split,
         )  # fmt: skip
-        sc, codes, tk, lengths, phr = evaluate.single_task_chains(*setups)
-        done = run(params, jax.random.PRNGKey(bc_seed + 6), sc, codes, tk, lengths=lengths, phrasings=phr)
-        closed_loop[split] = evaluate.summarize_tasks(np.asarray(done) >= 1, setups[2])
+        closed_loop[split] = evaluate.single_task_success(
+            run, params, jax.random.PRNGKey(bc_seed + 6), setups
+        )
+        del closed_loop[split]["success"]
     result = {
         "benchmark": "bc_check",
         "meta": benchlib.meta(),

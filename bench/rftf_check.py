@@ -113,12 +113,9 @@ def main(argv=None) -> int:
             setups = evaluate.task_setups(
                 jax.random.PRNGKey(args.seed + 5), args.eval_episodes, scene_ids, task_ids, split=split
             )
-            sc, codes, tk, lengths, phr = evaluate.single_task_chains(*setups)
-            done = run(
-                params, jax.random.PRNGKey(args.seed + 6), sc, codes, tk, lengths=lengths, phrasings=phr
+            result[split] = evaluate.single_task_success(
+                run, params, jax.random.PRNGKey(args.seed + 6), setups
             )
-            success = np.asarray(done) >= 1
-            result[split] = evaluate.summarize_tasks(success, setups[2]) | {"success": success.tolist()}
         result["wall_s"] = round(time.perf_counter() - t, 1)
         benchlib.write_json(eval_path(name), result)
         ev, tr = (result[k]["mean_task_success"] for k in ("eval", "train"))

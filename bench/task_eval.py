@@ -25,6 +25,7 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", nargs="+", default=None, help="task names (default: all startable)")
     p.add_argument("--split", default="eval", choices=("eval", "train"), help="phrasings")
     p.add_argument("--max-steps", type=int, default=360)
+    p.add_argument("--sample", action="store_true", help="sampled actions (default: greedy)")
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--seed", type=int, default=0, help="as the pipeline's tasks-* steps (seed + 17, + 18)")
     p.add_argument("--out", default=None)
@@ -32,7 +33,6 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
 
     import jax
-    import numpy as np
 
     from rftf_jax import bc, evaluate, jaxcache
     from rftf_jax.envs import PlaytableEnv, layouts, make_env
@@ -51,20 +51,18 @@ def main(argv=None) -> int:
     setups = evaluate.task_setups(key, args.episodes, ids, task_ids, args.split)
     n = int(setups[2].shape[0])
     env = make_env(scenes, impl=args.impl, batch=n)
-    run = evaluate.make_chain_evaluator(env, lambda prm: bc.greedy_policy(prm, mcfg), args.max_steps)
-    sc, codes, tk, lengths, phr = evaluate.single_task_chains(*setups)
+    policy_fn = lambda prm: bc.policy(prm, mcfg, sample=args.sample)  # noqa: E731
+    run = evaluate.make_chain_evaluator(env, policy_fn, args.max_steps)
     t_run = time.perf_counter()
-    done, diverged = run(
-        params, jax.random.PRNGKey(args.seed + 18), sc, codes, tk, progress=True,
-        lengths=lengths, phrasings=phr, with_diverged=True,
-    )  # fmt: skip
-    summary = evaluate.summarize_tasks(np.asarray(done) >= 1, setups[2])
+    summary = evaluate.single_task_success(
+        run, params, jax.random.PRNGKey(args.seed + 18), setups, progress=True
+    )
+    del summary["success"]
     result = {
         "benchmark": "task_eval",
         "meta": benchlib.meta(),
         "settings": vars(args) | {"impl": env.impl},
         **summary,
-        "diverged": int(np.sum(np.asarray(diverged))),
         "run_s_with_compile": round(time.perf_counter() - t_run, 1),
         "wall_s": round(time.perf_counter() - t0, 1),
     }

@@ -217,9 +217,17 @@ def load_policy(directory, step: int | None = None) -> tuple[dict, models.ModelC
 
 
 def greedy_policy(params: dict, mcfg: models.ModelConfig):
-    """The (init, act) pair of `rftf_jax.rollout` for a single-frame (history 1) policy acting greedily."""
+    """The (init, act) pair of `rftf_jax.rollout` for a single-frame (history 1) policy acting greedily
+    (each arm dimension at its distribution's mean bin, the gripper at its likelier side)."""
+    return policy(params, mcfg, sample=False)
+
+
+def policy(params: dict, mcfg: models.ModelConfig, sample: bool = False):
+    """The (init, act) pair of `rftf_jax.rollout` for a single-frame (history 1) policy: greedy, or with
+    `sample` drawing each action from the policy's 1000-bin distribution, as fine-tuning's rollouts
+    do (the key comes from the rollout)."""
     if mcfg.history != 1:
-        raise ValueError("greedy_policy needs a history-1 policy (longer histories need a frame buffer)")
+        raise ValueError("the policy needs history 1 here (longer histories need a frame buffer)")
     table = jnp.asarray(instructions.embedding_table())
 
     def init(key, task_id, state):
@@ -232,7 +240,9 @@ def greedy_policy(params: dict, mcfg: models.ModelConfig):
             state.obs.scene_obs[None],
             state.obs.layout[None],
         )
-        mean, _, logit = models.policy_apply(params, x, mcfg)
+        mean, log_std, logit = models.policy_apply(params, x, mcfg)
+        if sample:
+            return distributions.sample_action(key, mean, log_std, logit)[0], carry
         return distributions.deterministic_action(mean, logit)[0], carry
 
     return init, act

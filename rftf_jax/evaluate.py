@@ -324,6 +324,26 @@ def summarize_tasks(success, task_ids) -> dict:
     }
 
 
+def single_task_success(run, params, key, setups, pad_to: int | None = None, progress: bool = False) -> dict:
+    """Single-task evaluation: the episodes of `setups` (`task_setups`' four arrays) run as chains of
+    length 1 by `run` (a `make_chain_evaluator`), padded to `pad_to` rows so that evaluations of other
+    sizes share its compilation; `key` drives the resets and the policy.
+
+    Returns `summarize_tasks`' dict plus "success" (N bools, in the setups' order) and "diverged" (the
+    episodes whose physics went non-finite; each counts as a failure).
+    """
+    n = int(setups[2].shape[0])
+    sc, codes, tasks, lengths, phr = single_task_chains(*setups, pad_to=pad_to)
+    done, diverged = run(
+        params, key, sc, codes, tasks, progress=progress, lengths=lengths, phrasings=phr, with_diverged=True
+    )
+    success = np.asarray(done)[:n] >= 1
+    return summarize_tasks(success, setups[2]) | {
+        "success": success.tolist(),
+        "diverged": int(np.sum(np.asarray(diverged)[:n])),
+    }
+
+
 def eval_setups(num: int, scene: str):
     """CALVIN's first `num` evaluation chains in one scene: scene ids [N], init codes [N, 8], tasks [N, 5]."""
     codes, tasks = chains.eval_sequences_arrays(num)

@@ -25,6 +25,7 @@ import hashlib
 import json
 import os
 import time
+import types
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -171,6 +172,12 @@ class _Stop(Exception):
     """Raised after the step named by `until`."""
 
 
+def _device() -> str:
+    import jax
+
+    return str(jax.devices()[0].device_kind)
+
+
 def _jsonable(x: Any) -> Any:
     if dataclasses.is_dataclass(x):
         return _jsonable(dataclasses.asdict(x))
@@ -270,7 +277,8 @@ class Runner:
         t0 = time.perf_counter()
         result = _jsonable(fn())
         wall = round(time.perf_counter() - t0, 1)
-        _write_json(stamp, {"name": name, "hash": h, "config": config, "result": result, "wall_s": wall})
+        saved = {"name": name, "hash": h, "config": config, "result": result, "wall_s": wall}
+        _write_json(stamp, saved | {"device": _device()})
         if self.progress:
             print(f"[{name}] finished in {wall:.0f} s", flush=True)
         self.hashes[name], self.results[name], self.wall[name] = h, result, wall
@@ -348,15 +356,21 @@ def _mean_std(per_seed: list[dict]) -> dict:
 
 
 def step_names(preset: Preset) -> list[str]:
-    """The protocol's steps in the order they run (the names of `stages/<step>.json` and of --until)."""
+    """The protocol's steps in the order they run (the names of `stages/<step>.json` and of --until).
+
+    The steps that read the datasets come first (demonstrations, BC, the value model): a run split
+    over several GPU calls carries checkpoints between them, not the datasets. Then the single-task
+    evaluations and fine-tuning (the base's room to improve, RFTF against the sparse ablation), and
+    the CALVIN chains last, the costliest at the paper's size."""
     names = ["demos-ABC", "demos-D", "bc"] + [f"bc-k{k}" for k in preset.bc_budgets]
+    names += ["value", "value-check"]
     if preset.task_episodes:
         names += ["tasks-bc-all-D", "tasks-bc-all-ABC"] + [f"tasks-bc-k{k}-D" for k in preset.bc_budgets]
-    names += ["eval-base", "value", "value-check"]
     ppo = [f"ppo-{s}-{r}" for s, r in PPO_RUNS]
-    names += ppo + [f"eval-{n}" for n in ppo]
+    names += ppo
     if preset.task_episodes:
         names += [f"tasks-{n}-D" for n in ppo]
+    names += ["eval-base"] + [f"eval-{n}" for n in ppo]
     return names
 
 
@@ -527,6 +541,39 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         k: bc_step(f"bc-k{k}", dataclasses.replace(preset.bc, demos_per_task=k)) for k in preset.bc_budgets
     }
 
+    # -- value model -------------------------------------------------------------------------------
+    value_path = root / "value"
+
+    def value_fn():
+        init, _ = bc.load_policy(bc_path)
+        return value_train.train_value(
+            preset.value, data_abc, value_path, init_params=init, progress=progress
+        )
+
+    r.step("value", preset.value, value_fn, deps=("demos-ABC", "bc"))
+
+    def value_check():
+        params, vcfg = value_train.load_value(value_path)
+        table = jnp.asarray(_embedding_table())
+        out = {}
+        for label, path in (("ABC-val", data_abc), ("D", data_d)):
+            ds = data.Dataset.open(path, allow_actions=False)
+            scorer = value_train.EpisodeScorer(preset.value, table, int(ds.lengths.max()) + 1)
+            splits = ("val",) if label == "ABC-val" else ("train", "val")
+            parts = [value_train.evaluate_ordering(params, ds, s, scorer) for s in splits]
+            n = sum(p["episodes"] for p in parts)
+            out[label] = {
+                "ordering_accuracy": float(
+                    sum(p["ordering_accuracy"] * p["episodes"] for p in parts) / max(n, 1)
+                ),
+                "spearman": float(np.nanmean([p["spearman"] for p in parts])) if n else float("nan"),
+                "episodes": n,
+                "examples": _value_examples(params, ds, scorer, 3),
+            }
+        return out
+
+    r.step("value-check", {"examples": 3}, value_check, deps=("value", "demos-D"))
+
     mcfg = preset.bc.model
     policy_fn = lambda params: bc.greedy_policy(params, mcfg)  # noqa: E731
 
@@ -541,28 +588,12 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             setups = evaluate.task_setups(
                 jax.random.PRNGKey(seed + 17), preset.task_episodes, ids, split=split
             )
-            n = int(setups[2].shape[0])
-            sc, codes, tk, lengths, phr = evaluate.single_task_chains(*setups, pad_to=n_eval)
             t0 = time.perf_counter()
-            done, diverged = chain_eval(
-                params,
-                jax.random.PRNGKey(seed + 18),
-                sc,
-                codes,
-                tk,
-                progress=progress,
-                lengths=lengths,
-                phrasings=phr,
-                with_diverged=True,
+            out = evaluate.single_task_success(
+                chain_eval, params, jax.random.PRNGKey(seed + 18), setups, pad_to=n_eval, progress=progress
             )
-            out = evaluate.summarize_tasks(np.asarray(done)[:n] >= 1, setups[2])
-            wall = round(time.perf_counter() - t0, 1)
-            return out | {
-                "scenes": scenes,
-                "phrasings": split,
-                "diverged": int(np.sum(np.asarray(diverged)[:n])),
-                "wall_s": wall,
-            }
+            del out["success"]
+            return out | {"scenes": scenes, "phrasings": split, "wall_s": round(time.perf_counter() - t0, 1)}
 
         cfg = {
             "episodes_per_task": preset.task_episodes,
@@ -628,41 +659,6 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         }
         evals[label] = r.step(f"eval-{label}", cfg, eval_fn, deps=(dep,))
 
-    chain_step("base", bc_path, "bc")
-
-    # -- value model -------------------------------------------------------------------------------
-    value_path = root / "value"
-
-    def value_fn():
-        init, _ = bc.load_policy(bc_path)
-        return value_train.train_value(
-            preset.value, data_abc, value_path, init_params=init, progress=progress
-        )
-
-    r.step("value", preset.value, value_fn, deps=("demos-ABC", "bc"))
-
-    def value_check():
-        params, vcfg = value_train.load_value(value_path)
-        table = jnp.asarray(_embedding_table())
-        out = {}
-        for label, path in (("ABC-val", data_abc), ("D", data_d)):
-            ds = data.Dataset.open(path, allow_actions=False)
-            scorer = value_train.EpisodeScorer(preset.value, table, int(ds.lengths.max()) + 1)
-            splits = ("val",) if label == "ABC-val" else ("train", "val")
-            parts = [value_train.evaluate_ordering(params, ds, s, scorer) for s in splits]
-            n = sum(p["episodes"] for p in parts)
-            out[label] = {
-                "ordering_accuracy": float(
-                    sum(p["ordering_accuracy"] * p["episodes"] for p in parts) / max(n, 1)
-                ),
-                "spearman": float(np.nanmean([p["spearman"] for p in parts])) if n else float("nan"),
-                "episodes": n,
-                "examples": _value_examples(params, ds, scorer, 3),
-            }
-        return out
-
-    r.step("value-check", {"examples": 3}, value_check, deps=("value", "demos-D"))
-
     # -- fine-tuning ---------------------------------------------------------------------------------
     ppo_paths = {}
     for scenes, reward in PPO_RUNS:
@@ -696,11 +692,13 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         )
         ppo_paths[name] = path
 
-    for name, path in ppo_paths.items():
-        chain_step(name, path, name)
     if preset.task_episodes:
         for name, path in ppo_paths.items():
             tasks[f"{name}-D"] = single_task(f"tasks-{name}-D", path, EVAL_SCENE, "eval", (name,))
+    # the CALVIN chains last: at the paper's size (3 x 1000 chains a policy) they cost the most
+    chain_step("base", bc_path, "bc")
+    for name, path in ppo_paths.items():
+        chain_step(name, path, name)
 
     if r.worker > 0:  # worker 0 writes the summary
         return {"worker": r.worker, "wall_s": r.wall}
@@ -718,6 +716,52 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         summary["figures"] = []
         if progress:
             print(f"no figures ({err}); pip install -e '.[plot]' and run again to draw them")
+    _write_json(root / "summary.json", summary)
+    (root / "summary.md").write_text(render_markdown(summary))
+    if progress:
+        print(render_markdown(summary))
+    return summary
+
+
+def report(out: str | os.PathLike, progress: bool = True) -> dict:
+    """The summary of what a run has finished so far, read from its stamps (`<out>/stages/*.json`),
+    without running anything: `summary.json`, `summary.md` and the figures, with the steps still to run
+    listed under "missing" and their table rows marked 'not run'. For a run split over sessions
+    (`train.py --stage report`); a finished run's summary is the one `run` writes.
+    """
+    root = Path(out)
+    if not (root / "preset.json").exists() or not list((root / "stages").glob("*.json")):
+        raise FileNotFoundError(f"no run under {root} (it needs preset.json and stages/*.json)")
+    saved = json.loads((root / "preset.json").read_text())
+    preset = types.SimpleNamespace(
+        bc_budgets=tuple(saved["bc_budgets"]),
+        task_episodes=saved["task_episodes"],
+        eval_sequences=saved["eval_sequences"],
+        eval_seeds=tuple(saved["eval_seeds"]),
+        eval_max_steps=saved["eval_max_steps"],
+    )
+    names = step_names(preset)
+    stamps = {n: json.loads(p.read_text()) for n in names if (p := root / "stages" / f"{n}.json").exists()}
+    r = types.SimpleNamespace(
+        results={n: st["result"] for n, st in stamps.items()},
+        wall={n: st["wall_s"] for n, st in stamps.items()},
+        skipped=[],
+    )
+    ppo_paths = {f"ppo-{a}-{b}": root / "ppo" / f"{a}-{b}" for a, b in PPO_RUNS}
+    ppo_paths = {n: p for n, p in ppo_paths.items() if n in stamps}
+    evals = {n[len("eval-") :]: r.results[n] for n in names if n.startswith("eval-") and n in stamps}
+    tasks = {n[len("tasks-") :]: r.results[n] for n in names if n.startswith("tasks-") and n in stamps}
+    summary = _summary(saved["preset"], preset, r, root, evals, tasks, ppo_paths, sum(r.wall.values()))
+    # a run split over calls may have used several machines: each stamp names its own
+    devices = sorted({st.get("device", "not recorded") for st in stamps.values()})
+    summary["device"], summary["backend"] = " / ".join(devices), "report of the stamps"
+    summary["missing"] = [n for n in names if n not in stamps]
+    try:
+        from rftf_jax import plots
+
+        summary["figures"] = plots.plot_run(root)
+    except ImportError:
+        summary["figures"] = []
     _write_json(root / "summary.json", summary)
     (root / "summary.md").write_text(render_markdown(summary))
     if progress:
@@ -764,7 +808,7 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall)
         rows = _read_jsonl(path.parent / f"{path.name}.metrics.jsonl")
         curves[n] = [{k: row[k] for k in ("episodes", "success_rate", "kl", "mean_reward")} for row in rows]
     value_rows = _read_jsonl(root / "value.metrics.jsonl")
-    demos_res = {k: r.results[k] for k in ("demos-ABC", "demos-D")}
+    demos_res = {k: r.results[k] for k in ("demos-ABC", "demos-D") if k in r.results}
     return {
         "preset": name,
         "device": str(jax.devices()[0].device_kind),
@@ -777,8 +821,8 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall)
             for k, v in demos_res.items()
         },
         "bc": {k: r.results[k]["metrics"] for k in r.results if k == "bc" or k.startswith("bc-k")},
-        "value": {"epochs": value_rows, "check": r.results["value-check"]},
-        "finetune": {n: r.results[n] for n in ppo_paths} | {"curves": curves},
+        "value": {"epochs": value_rows, "check": r.results.get("value-check")},
+        "finetune": {n: r.results[n] for n in ppo_paths if n in r.results} | {"curves": curves},
         "eval": {
             "scene": EVAL_SCENE,
             "sequences": preset.eval_sequences,
@@ -790,7 +834,9 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall)
     }
 
 
-def _row(label: str, res: dict) -> str:
+def _row(label: str, res: dict | None) -> str:
+    if res is None:  # a partial report (`report`): the step has not run
+        return f"| {label} | " + " | ".join(["not run"] * len(LEVELS)) + " |"
     cells = [f"{res[k]['mean']:.3f} ± {res[k]['std']:.3f}" for k in LEVELS]
     return f"| {label} | " + " | ".join(cells) + " |"
 
@@ -806,29 +852,38 @@ def render_markdown(s: dict) -> str:
         f"Device: {s['device']} ({s['backend']}); total wall-clock {s['wall_s_total']:.0f} s"
         + (f" (skipped, done before: {', '.join(s['skipped'])})" if s["skipped"] else "")
         + ".",
+    ]
+    if s.get("missing"):
+        lines += [
+            "",
+            f"**Partial report: {len(s['missing'])} steps not run yet** ({', '.join(s['missing'])}); "
+            "their rows read 'not run'.",
+            "",
+        ]
+    lines += [
         f"Evaluation: {n} CALVIN chains in scene {s['eval']['scene']}, {s['eval']['max_steps']} steps per "
         f"subtask, evaluation phrasings; mean ± std over {seeds} evaluation seeds (one training run each).",
         "",
         "## Table 1: generalisation (fine-tuned in A, B, C; evaluated in D)",
         "",
         head,
-        _row("base policy (BC on ABC)", ev["base"]),
-        _row("RFTF (ABC)", ev["ppo-ABC-dense"]),
+        _row("base policy (BC on ABC)", ev.get("base")),
+        _row("RFTF (ABC)", ev.get("ppo-ABC-dense")),
         "",
         "## Table 2: adaptation (evaluated in D)",
         "",
         head,
-        _row("no fine-tuning", ev["base"]),
-        _row("RFTF in ABC", ev["ppo-ABC-dense"]),
-        _row("RFTF in D", ev["ppo-D-dense"]),
+        _row("no fine-tuning", ev.get("base")),
+        _row("RFTF in ABC", ev.get("ppo-ABC-dense")),
+        _row("RFTF in D", ev.get("ppo-D-dense")),
         "",
         "## Table 3: temporal-feedback (dense) vs sparse success reward",
         "",
         head,
-        _row("ABC, sparse", ev["ppo-ABC-sparse"]),
-        _row("ABC, RFTF", ev["ppo-ABC-dense"]),
-        _row("D, sparse", ev["ppo-D-sparse"]),
-        _row("D, RFTF", ev["ppo-D-dense"]),
+        _row("ABC, sparse", ev.get("ppo-ABC-sparse")),
+        _row("ABC, RFTF", ev.get("ppo-ABC-dense")),
+        _row("D, sparse", ev.get("ppo-D-sparse")),
+        _row("D, RFTF", ev.get("ppo-D-dense")),
         "",
         "## Value model",
         "",
@@ -839,11 +894,14 @@ def render_markdown(s: dict) -> str:
         f"| {e['epoch']} | {e['ordering_accuracy']:.3f} | {e['spearman']:.3f} |" for e in s["value"]["epochs"]
     ]
     chk = s["value"]["check"]
+    if chk:
+        lines += [
+            "",
+            f"Final model: ordering accuracy {chk['ABC-val']['ordering_accuracy']:.3f} on ABC validation "
+            f"({chk['ABC-val']['episodes']} episodes), {chk['D']['ordering_accuracy']:.3f} on scene D "
+            f"demonstrations ({chk['D']['episodes']} episodes, never trained on).",
+        ]
     lines += [
-        "",
-        f"Final model: ordering accuracy {chk['ABC-val']['ordering_accuracy']:.3f} on ABC validation "
-        f"({chk['ABC-val']['episodes']} episodes), {chk['D']['ordering_accuracy']:.3f} on scene D "
-        f"demonstrations ({chk['D']['episodes']} episodes, never trained on).",
         "",
         "## Fine-tuning",
         "",

@@ -151,3 +151,29 @@ def test_the_mean_is_fitted_by_regression_and_the_spread_by_likelihood(dataset):
     assert float(loss) == pytest.approx(float(m["nll"]))
     loss, m = bc.bc_loss(params, batch, CFG, table)
     assert float(loss) == pytest.approx(float(m["nll"]) + CFG.mean_weight * float(m["sq_err"]), rel=1e-5)
+
+
+def test_the_sampling_policy_draws_bins_and_the_greedy_one_does_not():
+    """bc.policy(sample=True) draws arm actions from the 1000 bins (a new key, a new action);
+    greedy_policy ignores the key."""
+    from types import SimpleNamespace
+
+    from rftf_jax import distributions
+
+    params = models.init_policy(jax.random.PRNGKey(3), CFG.model)
+    rng = np.random.default_rng(0)
+    obs = SimpleNamespace(
+        robot_obs=jax.numpy.asarray(rng.normal(size=models.ROBOT_OBS_DIM), jax.numpy.float32),
+        scene_obs=jax.numpy.asarray(rng.normal(size=models.SCENE_OBS_DIM), jax.numpy.float32),
+        layout=jax.numpy.asarray(rng.normal(size=models.LAYOUT_DIM), jax.numpy.float32),
+    )
+    state = SimpleNamespace(obs=obs)
+    _, sample = bc.policy(params, CFG.model, sample=True)
+    _, greedy = bc.greedy_policy(params, CFG.model)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    drawn = np.stack([np.asarray(sample(k, 2, 5, state, ())[0]) for k in keys])
+    fixed = np.stack([np.asarray(greedy(k, 2, 5, state, ())[0]) for k in keys])
+    assert drawn.shape == fixed.shape == (4, 7)
+    assert (fixed == fixed[0]).all() and len({tuple(a) for a in drawn[:, :6]}) == 4
+    centres = np.asarray(distributions.bin_centers())
+    assert np.isin(drawn[:, :6], centres).all() and np.isin(drawn[:, 6], [-1.0, 1.0]).all()

@@ -22,6 +22,8 @@ def test_train_rejects_unknown_stage_and_scene():
     assert out.returncode == 2 and "/no/bc" in out.stderr
     out = run("train.py", "--stage", "value", "--data", "/no/such/dataset")
     assert out.returncode == 2 and "/no/such/dataset" in out.stderr
+    out = run("train.py", "--stage", "report", "--out", "/no/such/run")
+    assert out.returncode == 2 and "no run under /no/such/run" in out.stderr
     out = run("train.py", "--env", "ABX", "--num-envs", "1", "--steps", "1")
     assert out.returncode == 2 and "subset" in out.stderr
 

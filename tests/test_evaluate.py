@@ -119,3 +119,26 @@ def test_single_task_chains_pad_to_one_batch():
     assert tasks[:2, 0].tolist() == [4, 7] and phr[:2, 0].tolist() == [9, 11]
     with pytest.raises(ValueError):
         evaluate.single_task_chains(sc[:2], codes[:2], tasks[:2, 0], phr[:2, 0], 1)
+
+
+def test_single_task_success_reads_only_the_real_episodes():
+    """The padding rows' results (here all successes, and one diverged) never count."""
+    seen = {}
+
+    def run(params, key, sc, codes, tasks, progress, lengths, phrasings, with_diverged):
+        seen.update(lengths=np.asarray(lengths), tasks=np.asarray(tasks), phrasings=np.asarray(phrasings))
+        done = jnp.asarray([1, 0, 0, 1, 1, 1])  # episodes: task 4 succeeds once of two, task 7 once
+        return done, jnp.asarray([False, True, False, False, False, True])
+
+    setups = (
+        jnp.asarray([3, 1, 2, 0]),
+        jnp.asarray(INIT)[None].repeat(4, 0),
+        jnp.asarray([4, 4, 7, 7]),
+        jnp.asarray([9, 10, 11, 12]),
+    )
+    res = evaluate.single_task_success(run, None, jax.random.PRNGKey(0), setups, pad_to=6)
+    assert seen["lengths"].tolist() == [1, 1, 1, 1, 0, 0]
+    assert seen["tasks"][:4, 0].tolist() == [4, 4, 7, 7]
+    assert seen["phrasings"][:4, 0].tolist() == [9, 10, 11, 12]
+    assert res["success"] == [True, False, False, True] and res["diverged"] == 1 and res["episodes"] == 4
+    assert res["per_task"] == {TASK_NAMES[4]: 0.5, TASK_NAMES[7]: 0.5} and res["mean_task_success"] == 0.5

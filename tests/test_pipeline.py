@@ -208,3 +208,17 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     assert stopped["stopped_after"] == "value"
     with pytest.raises(ValueError, match="unknown step"):
         pipeline.run("micro", out=out, preset=micro_preset(), progress=False, until="valu")
+    # a report of a run cut short: the finished steps' numbers as the full summary has them
+    import json
+
+    (out / "stages" / "eval-ppo-D-dense.json").unlink()
+    (out / "stages" / "tasks-ppo-D-sparse-D.json").unlink()
+    part = pipeline.report(out, progress=False)
+    assert part["missing"] == ["tasks-ppo-D-sparse-D", "eval-ppo-D-dense"]
+    assert part["eval"]["policies"] == {k: v for k, v in s["eval"]["policies"].items() if k != "ppo-D-dense"}
+    assert part["single_task"] == {k: v for k, v in s["single_task"].items() if k != "ppo-D-sparse-D"}
+    assert part["device"] == "cpu" and json.loads((out / "summary.json").read_text())["missing"]
+    md = (out / "summary.md").read_text()
+    assert "2 steps not run yet" in md and "| D, RFTF | not run |" in md
+    with pytest.raises(FileNotFoundError, match="no run under"):
+        pipeline.report(tmp_path / "nothing", progress=False)

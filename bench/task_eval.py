@@ -5,7 +5,10 @@ checkpoint, at any size.
 
     python bench/task_eval.py --checkpoint results/paper/bc --env D --episodes 4 --out task_eval.json
 
-Prints the per-task table and writes JSON (per-task rates, the mean over tasks, diverged episodes).
+Prints the per-task table and writes JSON (per-task rates, the mean over tasks, diverged episodes,
+and each episode's success in the setups' order: the setups and keys depend only on --seed,
+--episodes, --env, --tasks and --split, so two checkpoints' files pair episode by episode).
+--sample draws the actions from the policy's distribution instead of acting greedily.
 """
 
 from __future__ import annotations
@@ -57,7 +60,6 @@ def main(argv=None) -> int:
     summary = evaluate.single_task_success(
         run, params, jax.random.PRNGKey(args.seed + 18), setups, progress=True
     )
-    del summary["success"]
     result = {
         "benchmark": "task_eval",
         "meta": benchlib.meta(),

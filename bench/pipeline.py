@@ -145,19 +145,9 @@ def episode_setups(ctx: Ctx, num_envs: int, key):
 
 def network_policy(ctx: Ctx, params):
     """finetune.py's rollout policy: a stochastic action from the current params each step."""
-    from rftf_jax import distributions, models
+    from rftf_jax import bc
 
-    def init(key, task_id, state):
-        return ()
-
-    def act(key, task_id, phrasing_id, s, carry):
-        x = models.PolicyInput.single_frame(
-            ctx.table[phrasing_id][None], s.obs.robot_obs[None], s.obs.scene_obs[None], s.obs.layout[None]
-        )
-        mean, log_std, logit = models.policy_apply(params, x, ctx.mcfg)
-        return distributions.sample_action(key, mean, log_std, logit)[0], carry
-
-    return init, act
+    return bc.policy(params, ctx.mcfg, sample=True)
 
 
 def random_policy(action_size: int):

@@ -25,7 +25,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from rftf_jax import distributions, models, parallel, ppo, rewards, rollout
+from rftf_jax import bc, distributions, models, parallel, ppo, rewards, rollout
 from rftf_jax.envs import layouts
 from rftf_jax.envs.playtable import PlaytableEnv
 from rftf_jax.tasks import instructions, symbolic
@@ -142,17 +142,8 @@ def make_train_iteration(
         scenes = jax.random.choice(k_scene, weights.shape[0], (cfg.num_envs,), p=weights).astype(jnp.int32)
         phrasing = instructions.sample_phrasing_ids(k_phr, task, phr_ids, phr_counts)
 
-        def p_init(k, task_id, s):
-            return ()
-
         def one_env(params, k, scene, init_codes, task_id, phrasing_id):
-            def p_act(k, task_id, phrasing_id, s, carry):
-                x = models.PolicyInput.single_frame(
-                    table[phrasing_id][None], s.obs.robot_obs[None], s.obs.scene_obs[None], s.obs.layout[None]
-                )
-                mean, log_std, logit = models.policy_apply(params, x, mcfg)
-                return distributions.sample_action(k, mean, log_std, logit)[0], carry
-
+            p_init, p_act = bc.policy(params, mcfg, sample=True)
             ep, _ = rollout.episode(
                 env, p_init, p_act, k, scene, init_codes, task_id, phrasing_id, cfg.horizon
             )

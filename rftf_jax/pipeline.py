@@ -277,8 +277,11 @@ class Runner:
         t0 = time.perf_counter()
         result = _jsonable(fn())
         wall = round(time.perf_counter() - t0, 1)
-        saved = {"name": name, "hash": h, "config": config, "result": result, "wall_s": wall}
-        _write_json(stamp, saved | {"device": _device()})
+        _write_json(
+            stamp,
+            {"name": name, "hash": h, "config": config, "result": result, "wall_s": wall,
+             "device": _device()},
+        )  # fmt: skip
         if self.progress:
             print(f"[{name}] finished in {wall:.0f} s", flush=True)
         self.hashes[name], self.results[name], self.wall[name] = h, result, wall
@@ -707,7 +710,10 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
     evals = {k: r.results[f"eval-{k}"] for k in evals}
     tasks = {k: r.results[f"tasks-{k}"] for k in tasks}
     r.wall = {k: r.wall[k] for k in step_names(preset) if k in r.wall}
-    summary = _summary(preset_name, preset, r, root, evals, tasks, ppo_paths, time.perf_counter() - t_start)
+    wall = time.perf_counter() - t_start
+    summary = _summary(
+        preset_name, preset, r, root, evals, tasks, ppo_paths, wall, _device(), jax.default_backend()
+    )
     try:
         from rftf_jax import plots
 
@@ -751,10 +757,12 @@ def report(out: str | os.PathLike, progress: bool = True) -> dict:
     ppo_paths = {n: p for n, p in ppo_paths.items() if n in stamps}
     evals = {n[len("eval-") :]: r.results[n] for n in names if n.startswith("eval-") and n in stamps}
     tasks = {n[len("tasks-") :]: r.results[n] for n in names if n.startswith("tasks-") and n in stamps}
-    summary = _summary(saved["preset"], preset, r, root, evals, tasks, ppo_paths, sum(r.wall.values()))
     # a run split over calls may have used several machines: each stamp names its own
-    devices = sorted({st.get("device", "not recorded") for st in stamps.values()})
-    summary["device"], summary["backend"] = " / ".join(devices), "report of the stamps"
+    devices = " / ".join(sorted({st.get("device", "not recorded") for st in stamps.values()}))
+    summary = _summary(
+        saved["preset"], preset, r, root, evals, tasks, ppo_paths, sum(r.wall.values()), devices,
+        "report of the stamps",
+    )  # fmt: skip
     summary["missing"] = [n for n in names if n not in stamps]
     try:
         from rftf_jax import plots
@@ -800,9 +808,7 @@ def _value_examples(params, ds, scorer, n: int) -> list[dict]:
     return out
 
 
-def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall) -> dict:
-    import jax
-
+def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall, device, backend) -> dict:
     curves = {}
     for n, path in ppo_paths.items():
         rows = _read_jsonl(path.parent / f"{path.name}.metrics.jsonl")
@@ -811,8 +817,8 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall)
     demos_res = {k: r.results[k] for k in ("demos-ABC", "demos-D") if k in r.results}
     return {
         "preset": name,
-        "device": str(jax.devices()[0].device_kind),
-        "backend": jax.default_backend(),
+        "device": device,
+        "backend": backend,
         "wall_s_total": round(wall, 1),
         "wall_s": r.wall,
         "skipped": r.skipped,

@@ -24,19 +24,18 @@ echo "exit ${PIPESTATUS[0]}"; tail -n 40 "$OUT/paper.log"
 # only the newest checkpoint of each run travels back, and only while a step that reads it is still to
 # run (the returned files have a size limit: four fine-tuned policies besides the BC ones passed it
 # once); the datasets stay: the later parts don't read them
-wanted() {  # wanted RUN_DIR CONSUMER_STEP...: true while some consumer has no stamp yet
-  local d=$1; shift
+wanted() {  # wanted CONSUMER_STEP...: true while some consumer has no stamp yet
   for s in "$@"; do [ -f "$RES/stages/$s.json" ] || return 0; done
   return 1
 }
-ppo_steps=$(for r in ABC-dense ABC-sparse D-dense D-sparse; do echo ppo-$r; done)
+ppo_steps="ppo-ABC-dense ppo-ABC-sparse ppo-D-dense ppo-D-sparse"
 keep=$(for d in $RES/bc $RES/bc-k* $RES/value $RES/ppo/*-*; do
   [ -d "$d" ] || continue
   case $d in
-    */bc) wanted "$d" value tasks-bc-all-D tasks-bc-all-ABC eval-base $ppo_steps || continue ;;
-    */bc-k*) wanted "$d" "tasks-$(basename "$d")-D" || continue ;;
-    */value) wanted "$d" $ppo_steps || continue ;;
-    */ppo/*) r=$(basename "$d"); wanted "$d" "tasks-ppo-$r-D" "eval-ppo-$r" || continue ;;
+    */bc) wanted value tasks-bc-all-D tasks-bc-all-ABC eval-base $ppo_steps || continue ;;
+    */bc-k*) wanted "tasks-$(basename "$d")-D" || continue ;;
+    */value) wanted $ppo_steps || continue ;;
+    */ppo/*) r=$(basename "$d"); wanted "tasks-ppo-$r-D" "eval-ppo-$r" || continue ;;
   esac
   ls -d "$d"/[0-9]* 2>/dev/null | sort -V | tail -n 1; done)
 tar cf - $RES/stages $RES/*.json $RES/*.md $RES/*.jsonl $RES/ppo/*.jsonl $RES/ppo/*.json $RES/figures $(for k in $keep; do echo "$k" "$(dirname "$k")/config.json"; done) 2>/dev/null \

@@ -81,8 +81,10 @@ class FinetuneState:
     iteration: jax.Array
 
 
-def make_optimizer(cfg: FinetuneConfig, params: dict) -> optax.GradientTransformation:
-    return models.freeze_optimizer(optax.adam(cfg.lr), params, ("action",))
+def make_optimizer(cfg: FinetuneConfig, params: dict, lr: jax.Array | float | None = None):
+    """Adam on the action group (the rest frozen), at `lr` (default cfg.lr; the compiled iteration
+    passes its lr argument here, a traced scalar: Adam's state does not depend on it)."""
+    return models.freeze_optimizer(optax.adam(cfg.lr if lr is None else lr), params, ("action",))
 
 
 def init_state(cfg: FinetuneConfig, policy_params: dict, value_params: dict, key: jax.Array) -> FinetuneState:
@@ -111,10 +113,10 @@ def make_train_iteration(
 
     scene_ids: the global scene ids to fine-tune in (e.g. [3] for D, [0, 1, 2] for ABC).
 
-    The scene set and `cfg.dense` enter the compiled program as arguments, not constants, so runs that
-    differ only in them (ABC or D, dense or sparse) share one program: the same jitted function within
-    a process, and with the JAX implementation the same entry of the persistent compilation cache
-    (`rftf_jax.jaxcache`) across processes.
+    The scene set, `cfg.dense` and `cfg.lr` enter the compiled program as arguments, not constants, so
+    runs that differ only in them (ABC or D, dense or sparse, a learning-rate sweep) share one program:
+    the same jitted function within a process, and with the JAX implementation the same entry of the
+    persistent compilation cache (`rftf_jax.jaxcache`) across processes.
     mesh: None for one device, or a `parallel.make_mesh` mesh to split the cfg.num_envs envs over (it
       must divide them); the state then goes in replicated on it (`parallel.replicate`) and comes
       out so, as do the metrics.
@@ -136,7 +138,7 @@ def make_train_iteration(
     env.check_batch(per_device)
     shard = lambda t: parallel.constrain(t, mesh)  # batch axis over the devices; identity without a mesh
 
-    def iteration(state: FinetuneState, weights: jax.Array, dense: jax.Array):
+    def iteration(state: FinetuneState, weights: jax.Array, dense: jax.Array, lr: jax.Array):
         key, k_setup, k_scene, k_phr, k_roll, k_ppo = jax.random.split(state.key, 6)
         idx, task = symbolic.sample_task_pairs(k_setup, cfg.num_envs, codes, applicable)
         scenes = jax.random.choice(k_scene, weights.shape[0], (cfg.num_envs,), p=weights).astype(jnp.int32)
@@ -181,7 +183,7 @@ def make_train_iteration(
         logp_old = jax.lax.stop_gradient(logp_of(state.params, x_all, actions))
         logp_ref = jax.lax.stop_gradient(logp_of(state.ref_params, x_all, actions))
         flat_adv, flat_valid = shard((adv.reshape(n_steps), act_valid.reshape(n_steps)))
-        tx = make_optimizer(cfg, state.params)
+        tx = make_optimizer(cfg, state.params, lr)
 
         def loss_fn(params, mb):
             x, a, lo, lr_, ad, m = mb
@@ -233,9 +235,9 @@ def make_train_iteration(
         new = state.replace(params=params, opt_state=opt_state, key=key, iteration=state.iteration + 1)
         return new, metrics
 
-    # One jitted function per (env, config up to `dense`, model, mesh): within a process its
-    # compilation is reused by every run that differs only in the scenes or the reward.
-    memo_key = (id(env), dataclasses.replace(cfg, dense=True), mcfg, id(mesh))
+    # One jitted function per (env, config up to `dense` and `lr`, model, mesh): within a process its
+    # compilation is reused by every run that differs only in the scenes, the reward or the lr.
+    memo_key = (id(env), dataclasses.replace(cfg, dense=True, lr=0.0), mcfg, id(mesh))
     if memo_key not in _JITTED:
         if mesh is None:
             jitted = jax.jit(iteration, donate_argnums=0)
@@ -243,7 +245,7 @@ def make_train_iteration(
             rep = parallel.replicated(mesh)
             jitted = jax.jit(iteration, donate_argnums=0, in_shardings=rep, out_shardings=rep)
         _JITTED[memo_key] = (jitted, env, mesh)  # env and mesh held so their ids stay theirs
-    return _Bound(_JITTED[memo_key][0], weights, jnp.bool_(cfg.dense))
+    return _Bound(_JITTED[memo_key][0], (weights, jnp.bool_(cfg.dense), jnp.float32(cfg.lr)))
 
 
 _JITTED: dict = {}
@@ -263,22 +265,23 @@ def scene_weights(scene_ids, num_scenes: int = len(layouts.SCENES)) -> jax.Array
 
 
 class _Bound:
-    """A jitted iteration, or its jax Lowered / Compiled stage, with this run's scene weights and
-    reward flag bound: called as `iteration(state)`, and `lower(state)` / `compile()` give the same
-    kind of object again, so ahead-of-time compiled programs are called alike. Every other attribute
-    (`_cache_size`, `memory_analysis`, `as_text`, ...) is the wrapped object's own."""
+    """A jitted iteration, or its jax Lowered / Compiled stage, with this run's scene weights, reward
+    flag and learning rate bound (`args`): called as `iteration(state)`, and `lower(state)` /
+    `compile()` give the same kind of object again, so ahead-of-time compiled programs are called
+    alike. Every other attribute (`_cache_size`, `memory_analysis`, `as_text`, ...) is the wrapped
+    object's own."""
 
-    def __init__(self, stage, weights: jax.Array, dense: jax.Array):
-        self.stage, self.weights, self.dense = stage, weights, dense
+    def __init__(self, stage, args: tuple):
+        self.stage, self.args = stage, args
 
     def __call__(self, state: FinetuneState):
-        return self.stage(state, self.weights, self.dense)
+        return self.stage(state, *self.args)
 
     def lower(self, state: FinetuneState) -> _Bound:
-        return _Bound(self.stage.lower(state, self.weights, self.dense), self.weights, self.dense)
+        return _Bound(self.stage.lower(state, *self.args), self.args)
 
     def compile(self) -> _Bound:
-        return _Bound(self.stage.compile(), self.weights, self.dense)
+        return _Bound(self.stage.compile(), self.args)
 
     def __getattr__(self, name):
         return getattr(self.stage, name)

@@ -23,7 +23,8 @@ timeout "${BUDGET:-520}" python train.py --stage all --preset paper ${UNTIL:+--u
 echo "exit ${PIPESTATUS[0]}"; tail -n 40 "$OUT/paper.log"
 # only the newest checkpoint of each run travels back, and only while a step that reads it is still to
 # run (the returned files have a size limit: four fine-tuned policies besides the BC ones passed it
-# once); the datasets stay: the later parts don't read them
+# once); the datasets stay: the later parts don't read them. KEEP_PPO="D-dense D-sparse" brings those
+# fine-tuned policies back anyway (for evaluations run elsewhere).
 wanted() {  # wanted CONSUMER_STEP...: true while some consumer has no stamp yet
   for s in "$@"; do [ -f "$RES/stages/$s.json" ] || return 0; done
   return 1
@@ -35,7 +36,8 @@ keep=$(for d in $RES/bc $RES/bc-k* $RES/value $RES/ppo/*-*; do
     */bc) wanted value tasks-bc-all-D tasks-bc-all-ABC eval-base $ppo_steps || continue ;;
     */bc-k*) wanted "tasks-$(basename "$d")-D" || continue ;;
     */value) wanted $ppo_steps || continue ;;
-    */ppo/*) r=$(basename "$d"); wanted "tasks-ppo-$r-D" "eval-ppo-$r" || continue ;;
+    */ppo/*) r=$(basename "$d")
+      case " ${KEEP_PPO:-} " in *" $r "*) ;; *) wanted "tasks-ppo-$r-D" "eval-ppo-$r" || continue ;; esac ;;
   esac
   ls -d "$d"/[0-9]* 2>/dev/null | sort -V | tail -n 1; done)
 tar cf - $RES/stages $RES/*.json $RES/*.md $RES/*.jsonl $RES/ppo/*.jsonl $RES/ppo/*.json $RES/figures $(for k in $keep; do echo "$k" "$(dirname "$k")/config.json"; done) 2>/dev/null \

@@ -294,3 +294,37 @@ def test_small_checks_refuse_bad_input_before_any_work(script, argv, message, ca
         module.main(argv)
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
+    """bench/ppo_sweep.py in its smoke sizes from tiny checkpoints: one row for the base policy, then one
+    per evaluation point of each run, every row scoring the same episodes (so they pair), and a bad
+    run spec refused before any work."""
+    import ppo_sweep
+    from test_bc import synthetic
+    from test_value_train import synthetic_dataset
+
+    from rftf_jax import bc, models, value_train
+
+    tiny = models.ModelConfig.tiny()
+    bc.train_bc(bc.BCConfig(batch=8, steps=2, save_every=2, model=tiny), synthetic(tmp_path / "d"),
+                tmp_path / "bc", progress=False)  # fmt: skip
+    vcfg = value_train.ValueTrainConfig(windows=4, epochs=1, steps_per_epoch=1, model=tiny)
+    value_train.train_value(vcfg, synthetic_dataset(tmp_path / "v"), tmp_path / "value", progress=False)
+    argv = ["--bc", str(tmp_path / "bc"), "--value", str(tmp_path / "value"), "--smoke", "--episodes", "4",
+            "--eval-every", "2", "--eval-episodes", "1", "--out-dir", str(tmp_path / "s")]  # fmt: skip
+    assert ppo_sweep.main([*argv, "--runs", "dense:1e-3", "sparse:1e-3"]) == 0
+    rows = [json.loads(x) for x in (tmp_path / "s" / "sweep.jsonl").read_text().splitlines()]
+    assert [(r["run"], r["episodes"]) for r in rows] == [
+        ("base", 0),
+        ("dense-lr0.001", 2),
+        ("dense-lr0.001", 4),
+        ("sparse-lr0.001", 2),
+        ("sparse-lr0.001", 4),
+    ]
+    n = len(rows[0]["eval"]["sample"]["success"])
+    assert n >= 20 and all(len(r["eval"]["sample"]["success"]) == n for r in rows)
+    assert all(0.0 <= r["eval"]["sample"]["mean_task_success"] <= 1.0 for r in rows)
+    assert rows[-1]["last"]["iteration"] == 2
+    with pytest.raises(SystemExit):
+        ppo_sweep.main([*argv, "--runs", "dense"])

@@ -106,9 +106,10 @@ def test_a_finetuned_checkpoint_loads_as_a_policy(tmp_path):
     assert mcfg == MCFG and set(params) == {"encoders", "backbone", "action"}
 
 
-def test_scene_set_and_reward_do_not_change_the_program():
-    """ABC or D, dense or sparse: the same compiled program (so the persistent compilation cache
-    serves all four fine-tuning runs of the protocol), with only its arguments differing."""
+def test_scene_set_reward_and_lr_do_not_change_the_program():
+    """ABC or D, dense or sparse, any learning rate: the same compiled program (so the persistent
+    compilation cache serves all four fine-tuning runs of the protocol and an lr sweep), with only its
+    arguments differing; and the lr argument is the one that acts (0 leaves the policy as it was)."""
     import dataclasses
 
     env = make_env("D")
@@ -116,12 +117,16 @@ def test_scene_set_and_reward_do_not_change_the_program():
     policy = models.init_policy(k1, MCFG)
     state = finetune.init_state(CFG, policy, models.init_value_from_policy(k2, policy, MCFG), k3)
     step_d = finetune.make_train_iteration(env, CFG, MCFG, [3])
-    sparse = dataclasses.replace(CFG, dense=False)
+    sparse = dataclasses.replace(CFG, dense=False, lr=0.0)
     step_abc = finetune.make_train_iteration(env, sparse, MCFG, [0, 1, 2])
     assert step_abc.stage is step_d.stage  # the same jitted function
     # the lowered programs match too, up to the ids MJX Warp gives its FFI calls per registration
     text = lambda step: re.sub(r"call_id = \d+", "", step.lower(state).as_text())  # noqa: E731
     assert text(step_d) == text(step_abc)
+    before = jax.tree.map(np.asarray, state.params["action"])
+    frozen, _ = step_abc(jax.tree.map(jnp.array, state))
+    for x, y in zip(jax.tree.leaves(frozen.params["action"]), jax.tree.leaves(before), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), y)
     np.testing.assert_allclose(finetune.scene_weights([0, 1, 2]), [1 / 3, 1 / 3, 1 / 3, 0])
     with pytest.raises(ValueError):
         finetune.scene_weights([4])

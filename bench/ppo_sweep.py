@@ -1,0 +1,146 @@
+"""A fine-tuning sweep on fixed evaluation setups: RFTF runs (reward and learning rate per run) from one
+base policy and value model, each scored every --eval-every episodes by single-task success in D
+(evaluation phrasings, the same setups and keys for every policy, the base included), so that runs
+and checkpoints pair episode by episode.
+
+    python bench/ppo_sweep.py --bc results/paper/bc --value results/paper/value \\
+        --runs dense:3e-4 sparse:3e-4 dense:1e-4 --episodes 3000 --eval-every 1000 --out-dir sweep/
+    python bench/ppo_sweep.py --bc B --value V --smoke --runs dense:1e-3 --episodes 4 --eval-every 2 \
+        --eval-episodes 1 --out-dir /tmp/s  # 2 envs x 3 steps, 3-step evaluations: that it runs (CPU)
+
+Every run uses the paper preset's fine-tuning config (rftf_jax/pipeline.py) apart from the reward and
+the lr, fine-tunes in --env (fine-tuning phrasings), and shares one compiled iteration with the others
+(reward and lr are arguments of the program, `finetune.make_train_iteration`). The evaluation acts
+with sampled actions (the policy fine-tuning trains; `--greedy` adds greedy scoring) on the setups of
+the pipeline's tasks-* steps (seed + 17, + 18), padded as there so the compiled evaluator is shared.
+
+Writes `<out-dir>/sweep.jsonl`, one row per evaluation point as it ends (so a run cut short keeps
+what finished): run, reward, lr, episodes, the last iteration's metrics, and per evaluation mode the
+mean over tasks, per-task rates and each episode's success. `--deadline S` stops before a step that
+would start after S seconds from process start.
+"""
+
+from __future__ import annotations
+
+import time
+
+T_START = time.perf_counter()
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import benchlib  # noqa: E402  (puts the repo root on sys.path)
+
+
+def parse_run(text: str) -> tuple[str, float]:
+    reward, _, lr = text.partition(":")
+    if reward not in ("dense", "sparse") or not lr:
+        raise argparse.ArgumentTypeError(f"a run is REWARD:LR with REWARD dense or sparse, got {text!r}")
+    return reward, float(lr)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bc", required=True, help="base policy checkpoint")
+    p.add_argument("--value", required=True, help="value-model checkpoint")
+    p.add_argument("--env", default="D", help="scenes to fine-tune in")
+    p.add_argument("--runs", nargs="+", type=parse_run, default=[("dense", 3e-4)], help="REWARD:LR ...")
+    p.add_argument("--episodes", type=int, default=3000)
+    p.add_argument("--eval-every", type=int, default=1000, help="episodes between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=20, help="episodes per task")
+    p.add_argument("--greedy", action="store_true", help="also score with greedy actions")
+    p.add_argument("--smoke", action="store_true", help="2 envs x 3 steps, 3-step evaluations (tests)")
+    p.add_argument("--impl", default=None, choices=("jax", "warp"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--deadline", type=float, default=None, help="seconds from start; later steps skipped")
+    p.add_argument("--out-dir", required=True)
+    args = p.parse_args(argv)
+
+    import jax
+
+    from rftf_jax import bc, evaluate, finetune, jaxcache, pipeline, value_train
+    from rftf_jax.envs import PlaytableEnv, layouts, make_env
+
+    jaxcache.enable()
+    try:
+        scenes = layouts.parse_scenes(args.env)
+        policy, mcfg = bc.load_policy(args.bc)
+        value, _ = value_train.load_value(args.value)
+    except (ValueError, FileNotFoundError) as err:
+        p.error(str(err))
+    preset = pipeline.get_preset("paper")
+    base_cfg, max_steps = preset.ppo, preset.eval_max_steps
+    if args.smoke:
+        base_cfg, max_steps = dataclasses.replace(base_cfg, num_envs=2, horizon=3, minibatches=2), 3
+    iters_per_eval = max(1, args.eval_every // base_cfg.num_envs)
+    iterations = max(1, -(-args.episodes // base_cfg.num_envs))
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "sweep.jsonl"
+
+    # as the pipeline: one env of all four scenes, evaluations padded to its n_eval rows
+    ids = [PlaytableEnv.scene_id(s) for s in scenes]
+    setups = evaluate.task_setups(jax.random.PRNGKey(args.seed + 17), args.eval_episodes, [3], split="eval")
+    n = int(setups[2].shape[0])
+    pad_to = n if args.smoke else max(preset.eval_sequences * len(preset.eval_seeds), n)
+    env = make_env("ABCD", impl=args.impl, batch=max(base_cfg.num_envs, pad_to))
+    modes = ["sample"] + (["greedy"] if args.greedy else [])
+    evaluators = {
+        m: evaluate.make_chain_evaluator(
+            env, lambda prm, s=m == "sample": bc.policy(prm, mcfg, sample=s), max_steps
+        )
+        for m in modes
+    }
+    meta = {
+        "meta": benchlib.meta(),
+        "settings": vars(args) | {"impl": env.impl, "ppo": dataclasses.asdict(base_cfg)},
+    }
+    (out / "settings.json").write_text(json.dumps(meta, indent=1, default=str))
+
+    def late() -> bool:
+        return args.deadline is not None and time.perf_counter() - T_START > args.deadline
+
+    def score(params) -> dict:
+        res = {}
+        for m, run in evaluators.items():
+            t0 = time.perf_counter()
+            r = evaluate.single_task_success(
+                run, params, jax.random.PRNGKey(args.seed + 18), setups, pad_to=pad_to
+            )
+            res[m] = r | {"wall_s": round(time.perf_counter() - t0, 1)}
+        return res
+
+    def write(row: dict) -> None:
+        with open(log, "a", encoding="utf-8") as f:
+            f.write(json.dumps(row) + "\n")
+        ev = "  ".join(f"{m} {row['eval'][m]['mean_task_success']:.3f}" for m in row["eval"])
+        print(
+            f"{row['run']} @ {row['episodes']} episodes: {ev}  (t = {time.perf_counter() - T_START:.0f} s)",
+            flush=True,
+        )
+
+    write({"run": "base", "reward": None, "lr": 0.0, "episodes": 0, "eval": score(policy)})
+    for reward, lr in args.runs:
+        name = f"{reward}-lr{lr:g}"
+        cfg = dataclasses.replace(base_cfg, dense=reward == "dense", lr=lr)
+        ckpt = out / name
+        done = 0
+        while done < iterations and not late():
+            done = min(iterations, done + iters_per_eval)
+            t0 = time.perf_counter()
+            rows = finetune.train_ppo(
+                env, cfg, mcfg, ids, policy, value, ckpt, done, seed=args.seed, progress=True
+            )
+            train_s = time.perf_counter() - t0
+            params, _ = bc.load_policy(ckpt)
+            write({"run": name, "reward": reward, "lr": lr, "episodes": done * cfg.num_envs,
+                   "train_s": round(train_s, 1), "last": rows[-1], "eval": score(params)})  # fmt: skip
+    print(f"done in {time.perf_counter() - T_START:.0f} s -> {log}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

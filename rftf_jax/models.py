@@ -55,6 +55,7 @@ import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -97,6 +98,12 @@ class ModelConfig:
       ee_relative: also give each block token and the layout token the positions relative to the
         tcp, scaled by `REL_SCALE` (see `Encoders`). Checkpoints saved before this field existed
         load with False (`from_dict`).
+      absolute_xy: show the network where things are on the table (x, y of the tcp, the blocks and
+        the fixture handles, and the arm's joint angles, which also give the tcp away). False zeroes
+        those inputs, so that only the tcp-relative positions (needs `ee_relative`) and heights
+        remain: a policy that cannot see where the desk's fixtures sit cannot learn their places in
+        the training layouts, which is how an ABC policy misses them in D. Same parameter shapes
+        either way.
     """
 
     width: int = 128
@@ -110,6 +117,7 @@ class ModelConfig:
     log_std_max: float = 1.0
     log_std_init: float = -1.0
     ee_relative: bool = True
+    absolute_xy: bool = True
 
     def __post_init__(self):
         if self.width % self.num_heads:
@@ -121,6 +129,8 @@ class ModelConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.num_action_tokens < 1 or self.num_value_tokens < 1:
             raise ValueError("need at least one action token and one value token")
+        if not (self.absolute_xy or self.ee_relative):
+            raise ValueError("absolute_xy=False needs ee_relative (the network would see no positions)")
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
@@ -207,6 +217,14 @@ def block_features(scene_obs: Array) -> Array:
     return jnp.concatenate([blocks[..., :3], _sincos(blocks[..., 3:])], axis=-1)
 
 
+# 1 where an input stays with `absolute_xy=False`: robot features (pos, sin/cos euler, width, joints,
+# last gripper) lose the tcp's x, y and the joints; blocks (pos, sin/cos euler) and the four handles
+# of the layout (x, y, z each) lose x, y.
+_ROBOT_XY_MASK = np.asarray([0, 0, 1] + [1] * 6 + [1] + [0] * 7 + [1], jnp.float32)
+_BLOCK_XY_MASK = np.asarray([0, 0, 1] + [1] * 6, jnp.float32)
+_LAYOUT_XY_MASK = np.asarray([0, 0, 1] * (LAYOUT_DIM // 3), jnp.float32)
+
+
 def relative_positions(points: Array, robot_obs: Array) -> Array:
     """points [..., K, 3], robot_obs [..., 15] -> [..., K, 3]: (point - tcp) * REL_SCALE."""
     return (points - robot_obs[..., None, :3]) * REL_SCALE
@@ -222,9 +240,14 @@ class Encoders(nn.Module):
         d, h = self.cfg.width, self.cfg.history
         b = x.batch_size
         instr = nn.Dense(d, name="instruction")(x.instruction)[:, None]  # [B, 1, D]
-        robot = nn.Dense(d, name="robot")(robot_features(x.robot_obs))  # [B, H, D]
-        fixtures = nn.Dense(d, name="fixtures")(x.scene_obs[..., :NUM_FIXTURES])  # [B, H, D]
+        robot_in = robot_features(x.robot_obs)  # [B, H, 18]
         block_in, layout_in = block_features(x.scene_obs), x.layout  # [B, H, 3, 9], [B, H, 12]
+        if not self.cfg.absolute_xy:  # the relative positions below are taken before this
+            robot_in = robot_in * _ROBOT_XY_MASK
+            block_abs = block_in * _BLOCK_XY_MASK
+            layout_abs = x.layout * _LAYOUT_XY_MASK
+        robot = nn.Dense(d, name="robot")(robot_in)  # [B, H, D]
+        fixtures = nn.Dense(d, name="fixtures")(x.scene_obs[..., :NUM_FIXTURES])  # [B, H, D]
         if self.cfg.ee_relative:
             # A grasp needs the block's offset from the tcp to about a centimetre; from absolute
             # positions the network would have to subtract two tokens' features across attention.
@@ -233,6 +256,9 @@ class Encoders(nn.Module):
             layout_in = jnp.concatenate(
                 [layout_in, relative_positions(handles, x.robot_obs).reshape(x.layout.shape)], -1
             )
+            if not self.cfg.absolute_xy:
+                block_in = jnp.concatenate([block_abs, block_in[..., BLOCK_FEATURES:]], -1)
+                layout_in = jnp.concatenate([layout_abs, layout_in[..., LAYOUT_DIM:]], -1)
         blocks = nn.Dense(d, name="block")(block_in)  # [B, H, 3, D], shared
         layout = nn.Dense(d, name="layout")(layout_in)  # [B, H, D]
         frame = jnp.concatenate([robot[:, :, None], fixtures[:, :, None], blocks, layout[:, :, None]], axis=2)

@@ -149,7 +149,20 @@ def _paper() -> Preset:
     )
 
 
-PRESETS: dict[str, Callable[[], Preset]] = {"tiny": _tiny, "paper": _paper}
+def _paper_rel() -> Preset:
+    # The paper preset with a base policy and value model that see no absolute x, y on the table
+    # (`ModelConfig.absolute_xy`), only tcp-relative positions: the paper preset's base learnt ABC's
+    # fixture places (drawer, LED 0% in D). On the 2-core CPU (bench/bc_check.py, ABC -> D, the
+    # slider, drawer and LED tasks, 16 episodes each a phrasing split, session 25) it reached 65% / 46%
+    # in D (training / evaluation phrasings) against 12% / 33% with absolute positions.
+    p = _paper()
+    m = dataclasses.replace(p.bc.model, absolute_xy=False)
+    return dataclasses.replace(
+        p, bc=dataclasses.replace(p.bc, model=m), value=dataclasses.replace(p.value, model=m)
+    )
+
+
+PRESETS: dict[str, Callable[[], Preset]] = {"tiny": _tiny, "paper": _paper, "paper-rel": _paper_rel}
 
 
 def get_preset(name: str, seed: int = 0) -> Preset:

@@ -279,3 +279,25 @@ def test_ee_relative_features_and_old_configs():
     robot = jnp.zeros(15).at[:3].set(jnp.asarray([0.1, -0.2, 0.5]))
     pts = jnp.asarray([[0.1, -0.2, 0.5], [0.2, -0.2, 0.45]])
     np.testing.assert_allclose(models.relative_positions(pts, robot), [[0, 0, 0], [1.0, 0, -0.5]], atol=1e-6)
+
+
+def test_without_absolute_xy_a_shifted_table_looks_the_same(batch):
+    """absolute_xy=False: moving the tcp, the blocks and the fixture handles by the same (dx, dy), and
+    changing the joint angles, leaves the outputs as they were (only tcp-relative positions and
+    heights are seen); with absolute positions (the default) the same move changes them."""
+    r, s, lay = (np.asarray(a).copy() for a in (batch.robot_obs, batch.scene_obs, batch.layout))
+    d = np.asarray([0.13, -0.07])
+    r[..., 0:2] += d
+    r[..., 7:14] += 0.3  # joints
+    for k in range(3):
+        s[..., 6 + 6 * k : 8 + 6 * k] += d
+    for k in range(4):
+        lay[..., 3 * k : 3 * k + 2] += d
+    moved = batch.replace(robot_obs=jnp.asarray(r), scene_obs=jnp.asarray(s), layout=jnp.asarray(lay))
+    for absolute_xy in (False, True):
+        cfg = dataclasses.replace(CFG, absolute_xy=absolute_xy)
+        params = models.init_policy(jax.random.PRNGKey(3), cfg)
+        a, b = (models.policy_apply(params, x, cfg)[0] for x in (batch, moved))
+        assert np.allclose(a, b, atol=1e-5) == (not absolute_xy)
+    with pytest.raises(ValueError, match="needs ee_relative"):
+        models.ModelConfig.tiny(absolute_xy=False, ee_relative=False)

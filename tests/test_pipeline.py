@@ -1,7 +1,9 @@
 """The protocol driver: steps run once per config, reruns skip, changed configs stop loudly."""
 
+import dataclasses
 import json
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -123,6 +125,19 @@ def test_presets():
     assert paper.demo_exec_noise == pipeline.DEMO_EXEC_NOISE > 0 and paper.demo_expert.action_noise == 0
     for p in (tiny, paper):
         assert (p.ppo.num_envs * p.ppo.horizon) % p.ppo.minibatches == 0
+    # paper-rel: the paper preset but for the models' absolute x, y (policy and value alike)
+    rel = pipeline.get_preset("paper-rel", seed=3)
+    assert rel.bc.model == rel.value.model == dataclasses.replace(paper.bc.model, absolute_xy=False)
+    assert rel.bc.seed == 3 and dataclasses.replace(rel, bc=paper.bc, value=paper.value) == paper
+
+
+def test_train_py_offers_every_preset():
+    """train.py lists the presets without importing the pipeline (its --help stays fast)."""
+    import re
+
+    text = (Path(__file__).parent.parent / "train.py").read_text()
+    offered = re.search(r'"--preset", default="paper", choices=\(([^)]*)\)', text).group(1)
+    assert sorted(x.strip().strip('"') for x in offered.split(",")) == sorted(pipeline.PRESETS)
 
 
 def test_task_setups_cover_every_startable_task():

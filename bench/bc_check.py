@@ -45,6 +45,7 @@ def main(argv=None) -> int:
     p.add_argument("--exec-noise", type=float, default=0.0, help="demos.DemoConfig.exec_noise (DART)")
     p.add_argument("--absolute-obs", action="store_true", help="models.ModelConfig(ee_relative=False)")
     p.add_argument("--no-absolute-xy", action="store_true", help="models.ModelConfig(absolute_xy=False)")
+    p.add_argument("--no-joints", action="store_true", help="models.ModelConfig(joint_angles=False)")
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--seed", type=int, default=0, help="demonstrations (and BC unless --bc-seed)")
     p.add_argument("--bc-seed", type=int, default=None, help="BC's init and batches, and the evaluation")
@@ -93,13 +94,18 @@ def main(argv=None) -> int:
     demo_info = None
     if not same:
         demo_info = demos.generate(dcfg, path, overwrite=True, env=env)
-    mcfg = models.ModelConfig(ee_relative=not args.absolute_obs, absolute_xy=not args.no_absolute_xy)
+    mcfg = models.ModelConfig(
+        ee_relative=not args.absolute_obs,
+        absolute_xy=not args.no_absolute_xy,
+        joint_angles=not args.no_joints,
+    )
     bc_seed = args.seed if args.bc_seed is None else args.bc_seed
     clip = None if args.clip_norm.lower() == "none" else float(args.clip_norm)
     bcfg = bc.BCConfig(batch=256, lr=args.lr, steps=args.steps, save_every=args.steps, seed=bc_seed,
                        model=mcfg, mean_weight=weight, schedule=args.schedule, clip_norm=clip,
                        gripper_lookahead=args.gripper_lookahead)  # fmt: skip
     obs = ("abs" if args.absolute_obs else "rel") + ("_noxy" if args.no_absolute_xy else "")
+    obs += "_nojoints" if args.no_joints else ""
     opt = f"{args.schedule}_clip{args.clip_norm}"
     opt += f"_ga{args.gripper_lookahead}" if args.gripper_lookahead else ""
     ckpt = out / f"bc_{obs}_{opt}_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}_seed{bc_seed}_{path.name}"

@@ -99,11 +99,12 @@ class ModelConfig:
         tcp, scaled by `REL_SCALE` (see `Encoders`). Checkpoints saved before this field existed
         load with False (`from_dict`).
       absolute_xy: show the network where things are on the table (x, y of the tcp, the blocks and
-        the fixture handles, and the arm's joint angles, which also give the tcp away). False zeroes
-        those inputs, so that only the tcp-relative positions (needs `ee_relative`) and heights
-        remain: a policy that cannot see where the desk's fixtures sit cannot learn their places in
-        the training layouts, which is how an ABC policy misses them in D. Same parameter shapes
-        either way.
+        the fixture handles). False zeroes those inputs, so that only the tcp-relative positions
+        (needs `ee_relative`) and heights remain: a policy that cannot see where the desk's fixtures
+        sit cannot learn their places in the training layouts, which is how an ABC policy misses
+        them in D. Same parameter shapes either way.
+      joint_angles: show the arm's joint angles (robot_obs[7:14]); they also give the tcp's place
+        away. False zeroes them.
     """
 
     width: int = 128
@@ -118,6 +119,7 @@ class ModelConfig:
     log_std_init: float = -1.0
     ee_relative: bool = True
     absolute_xy: bool = True
+    joint_angles: bool = True
 
     def __post_init__(self):
         if self.width % self.num_heads:
@@ -218,11 +220,12 @@ def block_features(scene_obs: Array) -> Array:
 
 
 # 1 where an input stays with `absolute_xy=False`: robot features (pos, sin/cos euler, width, joints,
-# last gripper) lose the tcp's x, y and the joints; blocks (pos, sin/cos euler) and the four handles
-# of the layout (x, y, z each) lose x, y.
-_ROBOT_XY_MASK = np.asarray([0, 0, 1] + [1] * 6 + [1] + [0] * 7 + [1], jnp.float32)
-_BLOCK_XY_MASK = np.asarray([0, 0, 1] + [1] * 6, jnp.float32)
-_LAYOUT_XY_MASK = np.asarray([0, 0, 1] * (LAYOUT_DIM // 3), jnp.float32)
+# last gripper) lose the tcp's x, y; blocks (pos, sin/cos euler) and the four handles of the layout
+# (x, y, z each) lose x, y. With `joint_angles=False` the robot features lose the joints.
+_ROBOT_XY_MASK = np.asarray([0, 0, 1] + [1] * 6 + [1] + [1] * 7 + [1], np.float32)
+_ROBOT_JOINT_MASK = np.asarray([1] * 10 + [0] * 7 + [1], np.float32)
+_BLOCK_XY_MASK = np.asarray([0, 0, 1] + [1] * 6, np.float32)
+_LAYOUT_XY_MASK = np.asarray([0, 0, 1] * (LAYOUT_DIM // 3), np.float32)
 
 
 def relative_positions(points: Array, robot_obs: Array) -> Array:
@@ -242,6 +245,8 @@ class Encoders(nn.Module):
         instr = nn.Dense(d, name="instruction")(x.instruction)[:, None]  # [B, 1, D]
         robot_in = robot_features(x.robot_obs)  # [B, H, 18]
         block_in, layout_in = block_features(x.scene_obs), x.layout  # [B, H, 3, 9], [B, H, 12]
+        if not self.cfg.joint_angles:
+            robot_in = robot_in * _ROBOT_JOINT_MASK
         if not self.cfg.absolute_xy:  # the relative positions below are taken before this
             robot_in = robot_in * _ROBOT_XY_MASK
             block_abs = block_in * _BLOCK_XY_MASK

@@ -282,22 +282,27 @@ def test_ee_relative_features_and_old_configs():
 
 
 def test_without_absolute_xy_a_shifted_table_looks_the_same(batch):
-    """absolute_xy=False: moving the tcp, the blocks and the fixture handles by the same (dx, dy), and
-    changing the joint angles, leaves the outputs as they were (only tcp-relative positions and
-    heights are seen); with absolute positions (the default) the same move changes them."""
+    """absolute_xy=False: moving the tcp, the blocks and the fixture handles by the same (dx, dy)
+    leaves the outputs as they were (only tcp-relative positions and heights are seen); changed joint
+    angles still show unless joint_angles=False; with absolute positions (the default) the move shows."""
     r, s, lay = (np.asarray(a).copy() for a in (batch.robot_obs, batch.scene_obs, batch.layout))
     d = np.asarray([0.13, -0.07])
     r[..., 0:2] += d
-    r[..., 7:14] += 0.3  # joints
     for k in range(3):
         s[..., 6 + 6 * k : 8 + 6 * k] += d
     for k in range(4):
         lay[..., 3 * k : 3 * k + 2] += d
     moved = batch.replace(robot_obs=jnp.asarray(r), scene_obs=jnp.asarray(s), layout=jnp.asarray(lay))
-    for absolute_xy in (False, True):
-        cfg = dataclasses.replace(CFG, absolute_xy=absolute_xy)
+    r[..., 7:14] += 0.3
+    moved_joints = moved.replace(robot_obs=jnp.asarray(r))
+
+    def same(x, **flags):
+        cfg = dataclasses.replace(CFG, **flags)
         params = models.init_policy(jax.random.PRNGKey(3), cfg)
-        a, b = (models.policy_apply(params, x, cfg)[0] for x in (batch, moved))
-        assert np.allclose(a, b, atol=1e-5) == (not absolute_xy)
+        return np.allclose(*(models.policy_apply(params, y, cfg)[0] for y in (batch, x)), atol=1e-5)
+
+    assert same(moved, absolute_xy=False) and not same(moved)
+    assert not same(moved_joints, absolute_xy=False)
+    assert same(moved_joints, absolute_xy=False, joint_angles=False)
     with pytest.raises(ValueError, match="needs ee_relative"):
         models.ModelConfig.tiny(absolute_xy=False, ee_relative=False)

@@ -150,14 +150,15 @@ def _paper() -> Preset:
 
 
 def _paper_rel() -> Preset:
-    # The paper preset with a base policy and value model that see neither absolute x, y on the table
-    # nor the joint angles (`ModelConfig.absolute_xy`, `joint_angles`), only tcp-relative positions
-    # and heights: the paper preset's base learnt ABC's fixture places (drawer, LED 0% in D). On the
-    # 2-core CPU (bench/bc_check.py, ABC -> D, 16 episodes a task and phrasing split, session 25) the
-    # slider, drawer and LED tasks reached 65% / 46% in D (training / evaluation phrasings) against
-    # 12% / 33% with absolute positions, while three block tasks fell from 42% / 40% to 31% / 19%.
+    # The paper preset with a base policy and value model that do not see where on the table things
+    # are (`ModelConfig.absolute_xy`): only tcp-relative positions, heights and the joint angles. The
+    # paper preset's base learnt ABC's fixture places (drawer, LED 0% in D). On the 2-core CPU
+    # (bench/bc_check.py, ABC -> D, 16 episodes a task and phrasing split, one seed, session 25),
+    # the slider, drawer and LED tasks reached 60% / 48% in D (training / evaluation phrasings)
+    # against 12% / 33% with absolute positions, and three block tasks 48% / 54% against 42% / 40%;
+    # hiding the joint angles as well cost the block tasks (31% / 19%).
     p = _paper()
-    m = dataclasses.replace(p.bc.model, absolute_xy=False, joint_angles=False)
+    m = dataclasses.replace(p.bc.model, absolute_xy=False)
     return dataclasses.replace(
         p, bc=dataclasses.replace(p.bc, model=m), value=dataclasses.replace(p.value, model=m)
     )

@@ -125,9 +125,9 @@ def test_presets():
     assert paper.demo_exec_noise == pipeline.DEMO_EXEC_NOISE > 0 and paper.demo_expert.action_noise == 0
     for p in (tiny, paper):
         assert (p.ppo.num_envs * p.ppo.horizon) % p.ppo.minibatches == 0
-    # paper-rel: the paper preset but for the models' absolute x, y and joints (policy and value alike)
+    # paper-rel: the paper preset but for the models' absolute x, y (policy and value alike)
     rel = pipeline.get_preset("paper-rel", seed=3)
-    no_xy = dataclasses.replace(paper.bc.model, absolute_xy=False, joint_angles=False)
+    no_xy = dataclasses.replace(paper.bc.model, absolute_xy=False)
     assert rel.bc.model == rel.value.model == no_xy
     assert rel.bc.seed == 3 and dataclasses.replace(rel, bc=paper.bc, value=paper.value) == paper
 

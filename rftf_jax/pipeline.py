@@ -151,12 +151,11 @@ def _paper() -> Preset:
 
 def _paper_rel() -> Preset:
     # The paper preset with a base policy and value model that do not see where on the table things
-    # are (`ModelConfig.absolute_xy`): only tcp-relative positions, heights and the joint angles. The
-    # paper preset's base learnt ABC's fixture places (drawer, LED 0% in D). On the 2-core CPU
-    # (bench/bc_check.py, ABC -> D, 16 episodes a task and phrasing split, one seed, session 25),
-    # the slider, drawer and LED tasks reached 60% / 48% in D (training / evaluation phrasings)
-    # against 12% / 33% with absolute positions, and three block tasks 48% / 54% against 42% / 40%;
-    # hiding the joint angles as well cost the block tasks (31% / 19%).
+    # are (`ModelConfig.absolute_xy`): only tcp-relative positions, heights and the joint angles. An
+    # experiment on why the paper preset's base misses D's fixtures (drawer, LED 0% in D after
+    # 95-100% in ABC). On the 2-core CPU (bench/bc_check.py, ABC -> D, 3 fixture tasks, 16 episodes
+    # a cell, session 25) it won with one BC seed (0.60 against 0.12) and lost with another (0.27
+    # against 0.48): unsettled at that size; docs/results.md.
     p = _paper()
     m = dataclasses.replace(p.bc.model, absolute_xy=False)
     return dataclasses.replace(

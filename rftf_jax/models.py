@@ -222,7 +222,7 @@ def block_features(scene_obs: Array) -> Array:
 # 1 where an input stays with `absolute_xy=False`: robot features (pos, sin/cos euler, width, joints,
 # last gripper) lose the tcp's x, y; blocks (pos, sin/cos euler) and the four handles of the layout
 # (x, y, z each) lose x, y. With `joint_angles=False` the robot features lose the joints.
-_ROBOT_XY_MASK = np.asarray([0, 0, 1] + [1] * 6 + [1] + [1] * 7 + [1], np.float32)
+_ROBOT_XY_MASK = np.asarray([0, 0] + [1] * 16, np.float32)
 _ROBOT_JOINT_MASK = np.asarray([1] * 10 + [0] * 7 + [1], np.float32)
 _BLOCK_XY_MASK = np.asarray([0, 0, 1] + [1] * 6, np.float32)
 _LAYOUT_XY_MASK = np.asarray([0, 0, 1] * (LAYOUT_DIM // 3), np.float32)
@@ -244,26 +244,24 @@ class Encoders(nn.Module):
         b = x.batch_size
         instr = nn.Dense(d, name="instruction")(x.instruction)[:, None]  # [B, 1, D]
         robot_in = robot_features(x.robot_obs)  # [B, H, 18]
-        block_in, layout_in = block_features(x.scene_obs), x.layout  # [B, H, 3, 9], [B, H, 12]
+        block_feats = block_features(x.scene_obs)  # [B, H, 3, 9]
+        block_in, layout_in = block_feats, x.layout  # [B, H, 12]
         if not self.cfg.joint_angles:
             robot_in = robot_in * _ROBOT_JOINT_MASK
-        if not self.cfg.absolute_xy:  # the relative positions below are taken before this
+        if not self.cfg.absolute_xy:  # the relative positions below still come from the full inputs
             robot_in = robot_in * _ROBOT_XY_MASK
-            block_abs = block_in * _BLOCK_XY_MASK
-            layout_abs = x.layout * _LAYOUT_XY_MASK
+            block_in = block_in * _BLOCK_XY_MASK
+            layout_in = layout_in * _LAYOUT_XY_MASK
         robot = nn.Dense(d, name="robot")(robot_in)  # [B, H, D]
         fixtures = nn.Dense(d, name="fixtures")(x.scene_obs[..., :NUM_FIXTURES])  # [B, H, D]
         if self.cfg.ee_relative:
             # A grasp needs the block's offset from the tcp to about a centimetre; from absolute
             # positions the network would have to subtract two tokens' features across attention.
-            block_in = jnp.concatenate([block_in, relative_positions(block_in[..., :3], x.robot_obs)], -1)
+            block_in = jnp.concatenate([block_in, relative_positions(block_feats[..., :3], x.robot_obs)], -1)
             handles = x.layout.reshape(*x.layout.shape[:-1], LAYOUT_DIM // 3, 3)
             layout_in = jnp.concatenate(
                 [layout_in, relative_positions(handles, x.robot_obs).reshape(x.layout.shape)], -1
             )
-            if not self.cfg.absolute_xy:
-                block_in = jnp.concatenate([block_abs, block_in[..., BLOCK_FEATURES:]], -1)
-                layout_in = jnp.concatenate([layout_abs, layout_in[..., LAYOUT_DIM:]], -1)
         blocks = nn.Dense(d, name="block")(block_in)  # [B, H, 3, D], shared
         layout = nn.Dense(d, name="layout")(layout_in)  # [B, H, D]
         frame = jnp.concatenate([robot[:, :, None], fixtures[:, :, None], blocks, layout[:, :, None]], axis=2)

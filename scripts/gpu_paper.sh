@@ -2,6 +2,10 @@
 # The paper preset on the GPU machine, in parts that fit one device call each (`run` tool, $OUT set).
 #   UNTIL=value-check bash scripts/gpu_paper.sh     # part 1: demos, base policies, value model
 #   bash scripts/gpu_paper.sh                       # later parts: fine-tuning and evaluation (continues)
+#   PRESET=paper-rel RES=runs/paper-rel bash scripts/gpu_paper.sh   # another preset, another directory
+# RES under an ignored directory (runs/) survives between calls on a warm machine; a tracked one
+# (results/paper) is overwritten there by this checkout's copy at every call, so resuming it needs
+# carry/ (scripts/paper_carry.sh).
 # Each call stops at BUDGET seconds (default 520) and the next resumes: finished steps are skipped,
 # bc / value / ppo resume from their last checkpoint, a step cut mid-way otherwise starts again.
 # Part 1 (through value-check) took three calls, ~1,280 s, on an H200 (2026-12-16, docs/results.md),
@@ -13,12 +17,13 @@
 # 16 MiB a returned file may have.
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
-RES=results/paper
+PRESET=${PRESET:-paper}
+RES=${RES:-results/$PRESET}
 if ls carry/paper_state.tar.part* >/dev/null 2>&1; then
   cat carry/paper_state.tar.part* | tar xf - && echo "restored $(ls $RES/stages | wc -l) stamps"
 fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-timeout "${BUDGET:-520}" python train.py --stage all --preset paper ${UNTIL:+--until "$UNTIL"} 2>&1 \
+timeout "${BUDGET:-520}" python train.py --stage all --preset "$PRESET" --out "$RES" ${UNTIL:+--until "$UNTIL"} 2>&1 \
   | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
 echo "exit ${PIPESTATUS[0]}"; tail -n 40 "$OUT/paper.log"
 # only the newest checkpoint of each run travels back, and only while a step that reads it is still to

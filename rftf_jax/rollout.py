@@ -146,31 +146,34 @@ def episode(
             prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps, exec_noise,
         )  # fmt: skip
     k_reset, k_init, k_steps = jax.random.split(key, 3)
-    s0 = settle(env, env.reset(k_reset, scene_id, init_codes), settle_steps)
-    carry0 = init(k_init, task_id, s0)
+    reset = env.reset(k_reset, scene_id, init_codes)
+    n = settle_steps + horizon
 
-    def body(c, k):
-        state, pcarry, done = c
+    def body(c, inp):
+        state, pcarry, start_info, done = c
+        t, k = inp
+        begin = t == settle_steps
+        state, pcarry, start_info = _begin(begin, init, k_init, task_id, state, pcarry, start_info)
         action, pcarry_next = act(k, task_id, phrasing_id, state, pcarry)
-        nxt = env.step(state, perturb(k, action, exec_noise))
-        ok = rules.success(task_id, s0.info, nxt.info) & ~nxt.diverged
+        nxt = env.step(state, _executed(env, t < settle_steps, perturb(k, action, exec_noise)))
+        ok = rules.success(task_id, start_info, nxt.info) & ~nxt.diverged & (t >= settle_steps)
         live = ~done
         state = where_state(live, nxt, state)
         pcarry = _select(live, pcarry_next, pcarry)
         out = (state.obs, action, live, live & ok)
-        return (state, pcarry, done | ok), out
+        return (state, pcarry, start_info, done | ok), out
 
-    (final, _, _), (obs, actions, live, ok) = jax.lax.scan(
-        body, _vary_with((s0, carry0, jnp.bool_(False)), s0.scene_id), jax.random.split(k_steps, horizon)
-    )
-    cat = lambda first, rest: jnp.concatenate([first[None], rest], axis=0)
+    c0 = (reset, init(k_init, task_id, reset), reset.info, jnp.bool_(False))
+    xs = (jnp.arange(n, dtype=jnp.int32), _step_keys(k_steps, horizon, n))
+    (final, *_), (obs, actions, live, ok) = jax.lax.scan(body, _vary_with(c0, reset.scene_id), xs)
+    frames = lambda first, rest: jnp.concatenate([first[None], rest], axis=0)[settle_steps:]
     ep = Episodes(
-        robot_obs=cat(s0.obs.robot_obs, obs.robot_obs),
-        scene_obs=cat(s0.obs.scene_obs, obs.scene_obs),
-        layout=cat(s0.obs.layout, obs.layout),
-        actions=actions,
-        valid=cat(jnp.bool_(True), live),
-        length=live.sum().astype(jnp.int32),
+        robot_obs=frames(reset.obs.robot_obs, obs.robot_obs),
+        scene_obs=frames(reset.obs.scene_obs, obs.scene_obs),
+        layout=frames(reset.obs.layout, obs.layout),
+        actions=actions[settle_steps:],
+        valid=frames(jnp.bool_(True), live),
+        length=live[settle_steps:].sum().astype(jnp.int32),
         success=ok.any(),
         scene_id=jnp.asarray(scene_id, jnp.int32),
         task_id=jnp.asarray(task_id, jnp.int32),
@@ -181,13 +184,38 @@ def episode(
     return ep, final
 
 
+def _step_keys(key: jax.Array, horizon: int, n: int) -> jax.Array:
+    """[n] keys for a scan of n = settle + recorded steps: the recorded steps take
+    `split(key, horizon)`, as they would without settling; the settling steps, which draw nothing,
+    take copies of `key`."""
+    unused = jnp.broadcast_to(key, (n - horizon,) + key.shape)
+    return jnp.concatenate([unused, jax.random.split(key, horizon)])
+
+
+def _rest_action(env: PlaytableEnv) -> jax.Array:
+    """The resting action: no motion, gripper open."""
+    size = 8 if env.config.action_mode == "joint" else 7
+    return jnp.zeros(size, jnp.float32).at[-1].set(1.0)
+
+
+def _executed(env: PlaytableEnv, settling: jax.Array, action: jax.Array) -> jax.Array:
+    return jnp.where(settling, _rest_action(env), action)
+
+
+def _begin(begin, init, k_init, task_id, state, pcarry, start_info):
+    """At the settled state (`begin`): its step counter set to 0, the policy's carry initialised from
+    it, and its info kept as the rules' start state."""
+    state = state.replace(step=jnp.where(begin, jnp.zeros_like(state.step), state.step))
+    pcarry = _select(begin, init(k_init, task_id, state), pcarry)
+    return state, pcarry, _select(begin, state.info, start_info)
+
+
 def settle(env: PlaytableEnv, state: EnvState, n: int) -> EnvState:
     """`n` (static) resting steps (no motion, gripper open) for one env; the result's step counter is
     0. n = 0 returns `state` unchanged."""
     if n <= 0:
         return state
-    size = 8 if env.config.action_mode == "joint" else 7
-    rest = jnp.zeros(size, jnp.float32).at[-1].set(1.0)
+    rest = _rest_action(env)
     state = jax.lax.fori_loop(0, n, lambda _, s: env.step(s, rest), _vary_with(state, state.scene_id))
     return state.replace(step=jnp.zeros_like(state.step))
 
@@ -219,21 +247,25 @@ def _prefixed_episode(
         return jnp.where(rec, task_id, prefix[i]), jnp.where(rec, phrasing_id, prefix_phr[i])
 
     k_reset, k_init, k_steps = jax.random.split(key, 3)
-    s0 = settle(env, env.reset(k_reset, scene_id, init_codes), settle_steps)
+    reset = env.reset(k_reset, scene_id, init_codes)
     stage0 = next_stage(jnp.int32(0))
-    carry0 = init(k_init, current(stage0)[0], s0)
     t_start0 = jnp.where(stage0 >= n_prefix, 0, -1).astype(jnp.int32)
 
     def body(c, inp):
         state, pcarry, stage, start_info, n_rec, t_start, done = c
         t, k = inp
+        settling = t < settle_steps
+        state, pcarry, start_info = _begin(
+            t == settle_steps, init, k_init, current(stage)[0], state, pcarry, start_info
+        )
+        t = t - settle_steps  # the step index after settling (frames count from the settled state)
         k_act, k_new = jax.random.split(k)
         task_now, phr_now = current(stage)
         action, pcarry_next = act(k_act, task_now, phr_now, state, pcarry)
-        nxt = env.step(state, perturb(k_act, action, exec_noise))
-        ok = rules.success(task_now, start_info, nxt.info) & ~nxt.diverged
+        nxt = env.step(state, _executed(env, settling, perturb(k_act, action, exec_noise)))
+        ok = rules.success(task_now, start_info, nxt.info) & ~nxt.diverged & ~settling
         live = ~done
-        recording = live & (stage >= n_prefix)
+        recording = live & ~settling & (stage >= n_prefix)
         ok_main = recording & ok
         n_rec = n_rec + recording.astype(jnp.int32)
         switched = live & (stage < n_prefix) & ok
@@ -250,10 +282,15 @@ def _prefixed_episode(
         return (state, pcarry, stage, start_info, n_rec, t_start, done), out
 
     total = horizon + start_steps
-    c0 = _vary_with((s0, carry0, stage0, s0.info, jnp.int32(0), t_start0, jnp.bool_(False)), s0.scene_id)
-    xs = (jnp.arange(total, dtype=jnp.int32), jax.random.split(k_steps, total))
-    (final, _, _, _, n_rec, t_start, _), (obs, actions, ok) = jax.lax.scan(body, c0, xs)
-    cat = lambda first, rest: jnp.concatenate([first[None], rest], axis=0)
+    n = settle_steps + total
+    carry0 = init(k_init, current(stage0)[0], reset)
+    c0 = (reset, carry0, stage0, reset.info, jnp.int32(0), t_start0, jnp.bool_(False))
+    xs = (jnp.arange(n, dtype=jnp.int32), _step_keys(k_steps, total, n))
+    (final, _, _, _, n_rec, t_start, _), (obs, actions, ok) = jax.lax.scan(
+        body, _vary_with(c0, reset.scene_id), xs
+    )
+    cat = lambda first, rest: jnp.concatenate([first[None], rest], axis=0)[settle_steps:]
+    actions, ok = actions[settle_steps:], ok[settle_steps:]
     started = t_start >= 0
     # the recorded part, frames t_start .. t_start + horizon, moved to the front (later indices clip
     # to the last frame, which is frozen once the episode is over)
@@ -261,9 +298,9 @@ def _prefixed_episode(
     i_act = jnp.minimum(jnp.maximum(t_start, 0) + jnp.arange(horizon), total - 1)
     length = jnp.where(started, n_rec, 0).astype(jnp.int32)
     ep = Episodes(
-        robot_obs=cat(s0.obs.robot_obs, obs.robot_obs)[i_frame],
-        scene_obs=cat(s0.obs.scene_obs, obs.scene_obs)[i_frame],
-        layout=cat(s0.obs.layout, obs.layout)[i_frame],
+        robot_obs=cat(reset.obs.robot_obs, obs.robot_obs)[i_frame],
+        scene_obs=cat(reset.obs.scene_obs, obs.scene_obs)[i_frame],
+        layout=cat(reset.obs.layout, obs.layout)[i_frame],
         actions=actions[i_act],
         valid=started & (jnp.arange(horizon + 1) <= length),
         length=length,

@@ -26,6 +26,9 @@ against it. With
 `settle_steps = n > 0` the env first takes n resting steps (no motion, gripper open), unrecorded, and
 the settled state is the episode's s_0 and the rules' start state (its `step` counter is reset to 0).
 Every consumer (demonstrations, fine-tuning rollouts, `evaluate`) settles by the same SETTLE_STEPS.
+Here the settling steps are the first steps of the episode's scan (the policy's action replaced by
+the resting one), not a loop of their own: a second loop would hold a second copy of the whole MJX
+step, traced and compiled again (docs/benchmarks.md: a third of the fine-tuning iteration's tracing).
 
 Execution noise (`exec_noise`, static, default 0): the env executes the policy's action plus Gaussian
 noise of that std on every dim but the last (the gripper), clipped to [-1, 1], while `actions`

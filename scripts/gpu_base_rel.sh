@@ -3,7 +3,8 @@
 # and behaviour cloning (`train.py --stage all --preset paper-rel --until bc`), then single-task
 # success, 20 episodes a task, greedy, as the pipeline's tasks-bc-all-D (D, evaluation phrasings) and
 # tasks-bc-all-ABC (ABC, training phrasings) steps measure it (bench/task_eval.py, the same seeds),
-# both at once (two processes on one GPU: neither preallocates). Brings back the logs, the two JSONs, the stamps and the BC checkpoint.
+# both at once (two processes on one GPU: neither preallocates). Brings back the logs, the two
+# JSONs, the stamps and the BC checkpoint.
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 # under runs/ (ignored): it survives between calls on a warm machine, where gpu_paper.sh can go on with it:

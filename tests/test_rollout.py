@@ -67,6 +67,20 @@ def test_success_ends_the_episode(episodes):
     assert eps.task_id.tolist() == [TASK_NAMES.index("turn_on_led"), TASK_NAMES.index("open_drawer")]
 
 
+def test_s0_is_the_settled_reset_state(episodes):
+    """The episode's settling steps (inside its scan) give the state `rollout.settle` gives."""
+    eps, _ = episodes
+    env = make_env("ABCD")
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)  # as `rollout.rollout` and `episode` split them
+    k_reset = jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys)
+    settled = jax.jit(
+        jax.vmap(lambda k, s, c: rollout.settle(env, env.reset(k, s, c), rollout.SETTLE_STEPS))
+    )(k_reset, jnp.asarray([3, 1], jnp.int32), jnp.tile(jnp.asarray(INIT), (2, 1)))
+    for got, want in [(eps.robot_obs, settled.obs.robot_obs), (eps.scene_obs, settled.obs.scene_obs)]:
+        np.testing.assert_allclose(got[:, 0], np.asarray(want), atol=1e-5)
+    assert np.asarray(settled.step).tolist() == [0, 0]
+
+
 class _Wrapped:
     """The env with its `step` replaced by a subclass."""
 
@@ -124,6 +138,9 @@ def test_exec_noise_perturbs_what_runs_not_what_is_recorded():
         tasks, jnp.asarray([0, 1], jnp.int32),
     )  # fmt: skip
     recorded, executed = np.asarray(eps.actions), np.asarray(eps.robot_obs[:, 1:, :7])
+    # s_0 follows the settling steps, which executed the resting action, noise-free
+    rest = np.asarray([0.0] * 6 + [1.0], np.float32)
+    np.testing.assert_array_equal(np.asarray(eps.robot_obs[:, 0, :7]), np.broadcast_to(rest, (2, 7)))
     # the record is the policy's own action: the servo's, inside [-1, 1] and its gripper command
     assert np.all(recorded[..., 6] == -1.0) and np.all(executed[..., 6] == -1.0)
     noise = (executed - recorded)[..., :6]

@@ -155,7 +155,8 @@ def _paper_rel() -> Preset:
     # experiment on why the paper preset's base misses D's fixtures (drawer, LED 0% in D after
     # 95-100% in ABC). On the 2-core CPU (bench/bc_check.py, ABC -> D, 3 fixture tasks, 16 episodes
     # a cell, session 25) it won with one BC seed (0.60 against 0.12) and lost with another (0.27
-    # against 0.48): unsettled at that size; docs/results.md.
+    # against 0.48). At paper size (H100, session 26) it did worse in D: 9.4% single-task success
+    # against the paper base's 15.0%, 34.1% in ABC against 35.7%; docs/results.md.
     p = _paper()
     m = dataclasses.replace(p.bc.model, absolute_xy=False)
     return dataclasses.replace(

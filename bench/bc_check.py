@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     p.add_argument("--absolute-obs", action="store_true", help="models.ModelConfig(ee_relative=False)")
     p.add_argument("--no-absolute-xy", action="store_true", help="models.ModelConfig(absolute_xy=False)")
     p.add_argument("--no-joints", action="store_true", help="models.ModelConfig(joint_angles=False)")
+    p.add_argument("--handle-tokens", action="store_true", help="models.ModelConfig(handle_tokens=True)")
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--seed", type=int, default=0, help="demonstrations (and BC unless --bc-seed)")
     p.add_argument("--bc-seed", type=int, default=None, help="BC's init and batches, and the evaluation")
@@ -98,6 +99,7 @@ def main(argv=None) -> int:
         ee_relative=not args.absolute_obs,
         absolute_xy=not args.no_absolute_xy,
         joint_angles=not args.no_joints,
+        handle_tokens=args.handle_tokens,
     )
     bc_seed = args.seed if args.bc_seed is None else args.bc_seed
     clip = None if args.clip_norm.lower() == "none" else float(args.clip_norm)
@@ -105,7 +107,7 @@ def main(argv=None) -> int:
                        model=mcfg, mean_weight=weight, schedule=args.schedule, clip_norm=clip,
                        gripper_lookahead=args.gripper_lookahead)  # fmt: skip
     obs = ("abs" if args.absolute_obs else "rel") + ("_noxy" if args.no_absolute_xy else "")
-    obs += "_nojoints" if args.no_joints else ""
+    obs += ("_nojoints" if args.no_joints else "") + ("_handles" if args.handle_tokens else "")
     opt = f"{args.schedule}_clip{args.clip_norm}"
     opt += f"_ga{args.gripper_lookahead}" if args.gripper_lookahead else ""
     ckpt = out / f"bc_{obs}_{opt}_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}_seed{bc_seed}_{path.name}"

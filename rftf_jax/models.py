@@ -1,6 +1,6 @@
 """Policy and value model: our small stand-in for GR-MG / Seer, with the same anatomy.
 
-    tokens  = encoders(instruction, robot_obs, scene_obs, layout)         # [B, 1 + 6 H, D]
+    tokens  = encoders(instruction, robot_obs, scene_obs, layout)         # [B, 1 + T H, D]
     feats   = backbone([tokens, query tokens])                             # pre-LN transformer
     policy  : action tokens -> action head -> mean [B, 6] (tanh, in [-1, 1]), log_std [B, 6]
               (squashed into [log_std_min, log_std_max]), gripper_logit [B]
@@ -8,7 +8,8 @@
 
 Per frame (H frames of history, oldest first, the last one is the current step) the encoders
 make six tokens: robot state, fixtures (slider, drawer, button, switch, lightbulb, LED), one per
-block (red, blue, pink) and one for the layout (the four handle positions); the instruction
+block (red, blue, pink) and one for the layout (the four handle positions; with
+`ModelConfig.handle_tokens` one per handle, T = 9 tokens a frame instead of 6); the instruction
 embedding adds one token. With `ModelConfig.ee_relative` (the default) the block and layout tokens
 also see their positions relative to the tcp. Angles (the tcp euler robot_obs[3:6] and each block's euler
 scene_obs[6+6k+3 : 6+6k+6]) enter as (sin, cos), so a roll near +-pi, which wraps, is a smooth
@@ -68,17 +69,17 @@ INSTRUCTION_DIM = 384
 ROBOT_OBS_DIM = 15
 SCENE_OBS_DIM = 24
 LAYOUT_DIM = 12
+NUM_HANDLES = LAYOUT_DIM // 3  # drawer handle, slider handle, button, switch handle (x, y, z each)
 NUM_BLOCKS = 3
 NUM_FIXTURES = 6  # slider, drawer, button, switch, lightbulb, LED: scene_obs[0:6]
-TOKENS_PER_FRAME = 3 + NUM_BLOCKS  # robot, fixtures, blocks (3), layout
 BLOCK_FEATURES = 9  # per block: pos (3), sin/cos euler (6); `block_features`
 # Metres -> input units of the tcp-relative positions: a grasp needs ~1 cm, which becomes 0.1.
 REL_SCALE = 10.0
 
 GROUPS: tuple[str, ...] = ("encoders", "backbone", "action", "value")
-# Token types (the learned type embedding of each token).
-_INSTR, _ROBOT, _FIXTURES, _BLOCK0, _LAYOUT = 0, 1, 2, 3, 3 + NUM_BLOCKS
-_NUM_TYPES = _LAYOUT + 1
+# Token types (the learned type embedding of each token): the instruction, then a frame's tokens in
+# order (robot, fixtures, the blocks, the layout or one per handle); `ModelConfig.tokens_per_frame`.
+_INSTR, _ROBOT = 0, 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +106,11 @@ class ModelConfig:
         them in D. Same parameter shapes either way.
       joint_angles: show the arm's joint angles (robot_obs[7:14]); they also give the tcp's place
         away. False zeroes them.
+      handle_tokens: one token per fixture handle (the four of the layout, one shared Dense, told
+        apart by their type embeddings) instead of one token for all four. A scene whose handles
+        each sit where some training scene has them, in a combination none has (CALVIN's D against
+        A, B, C), then gives tokens seen in training, where the single token is a new input.
+        Different parameter shapes (`check_params`); checkpoints saved before the field load False.
     """
 
     width: int = 128
@@ -120,6 +126,12 @@ class ModelConfig:
     ee_relative: bool = True
     absolute_xy: bool = True
     joint_angles: bool = True
+    handle_tokens: bool = False
+
+    @property
+    def tokens_per_frame(self) -> int:
+        """Context tokens per frame: robot, fixtures, one per block, the layout (or one per handle)."""
+        return 2 + NUM_BLOCKS + (NUM_HANDLES if self.handle_tokens else 1)
 
     def __post_init__(self):
         if self.width % self.num_heads:
@@ -225,7 +237,7 @@ def block_features(scene_obs: Array) -> Array:
 _ROBOT_XY_MASK = np.asarray([0, 0] + [1] * 16, np.float32)
 _ROBOT_JOINT_MASK = np.asarray([1] * 10 + [0] * 7 + [1], np.float32)
 _BLOCK_XY_MASK = np.asarray([0, 0, 1] + [1] * 6, np.float32)
-_LAYOUT_XY_MASK = np.asarray([0, 0, 1] * (LAYOUT_DIM // 3), np.float32)
+_HANDLE_XY_MASK = np.asarray([0, 0, 1], np.float32)
 
 
 def relative_positions(points: Array, robot_obs: Array) -> Array:
@@ -234,7 +246,8 @@ def relative_positions(points: Array, robot_obs: Array) -> Array:
 
 
 class Encoders(nn.Module):
-    """PolicyInput -> context tokens [B, 1 + 6 H, D] (instruction first, then frame by frame)."""
+    """PolicyInput -> context tokens [B, 1 + T H, D] (instruction first, then frame by frame; T =
+    `ModelConfig.tokens_per_frame`, 6, or 9 with `handle_tokens`)."""
 
     cfg: ModelConfig
 
@@ -245,31 +258,37 @@ class Encoders(nn.Module):
         instr = nn.Dense(d, name="instruction")(x.instruction)[:, None]  # [B, 1, D]
         robot_in = robot_features(x.robot_obs)  # [B, H, 18]
         block_feats = block_features(x.scene_obs)  # [B, H, 3, 9]
-        block_in, layout_in = block_feats, x.layout  # [B, H, 12]
+        handles = x.layout.reshape(*x.layout.shape[:-1], NUM_HANDLES, 3)  # [B, H, 4, 3]
+        block_in, handle_in = block_feats, handles
         if not self.cfg.joint_angles:
             robot_in = robot_in * _ROBOT_JOINT_MASK
         if not self.cfg.absolute_xy:  # the relative positions below still come from the full inputs
             robot_in = robot_in * _ROBOT_XY_MASK
             block_in = block_in * _BLOCK_XY_MASK
-            layout_in = layout_in * _LAYOUT_XY_MASK
+            handle_in = handle_in * _HANDLE_XY_MASK
         robot = nn.Dense(d, name="robot")(robot_in)  # [B, H, D]
         fixtures = nn.Dense(d, name="fixtures")(x.scene_obs[..., :NUM_FIXTURES])  # [B, H, D]
+        handle_rel = None
         if self.cfg.ee_relative:
             # A grasp needs the block's offset from the tcp to about a centimetre; from absolute
             # positions the network would have to subtract two tokens' features across attention.
             block_in = jnp.concatenate([block_in, relative_positions(block_feats[..., :3], x.robot_obs)], -1)
-            handles = x.layout.reshape(*x.layout.shape[:-1], LAYOUT_DIM // 3, 3)
-            layout_in = jnp.concatenate(
-                [layout_in, relative_positions(handles, x.robot_obs).reshape(x.layout.shape)], -1
-            )
+            handle_rel = relative_positions(handles, x.robot_obs)  # [B, H, 4, 3]
         blocks = nn.Dense(d, name="block")(block_in)  # [B, H, 3, D], shared
-        layout = nn.Dense(d, name="layout")(layout_in)  # [B, H, D]
-        frame = jnp.concatenate([robot[:, :, None], fixtures[:, :, None], blocks, layout[:, :, None]], axis=2)
-        types = self.param("type_embedding", nn.initializers.normal(0.02), (_NUM_TYPES, d))
+        if self.cfg.handle_tokens:
+            per_handle = handle_in if handle_rel is None else jnp.concatenate([handle_in, handle_rel], -1)
+            layout = nn.Dense(d, name="handle")(per_handle)  # [B, H, 4, D], shared
+        else:  # one token: all positions, then all relative positions (the saved checkpoints' order)
+            parts = [handle_in] if handle_rel is None else [handle_in, handle_rel]
+            layout_in = jnp.concatenate([a.reshape(*a.shape[:-2], LAYOUT_DIM) for a in parts], -1)
+            layout = nn.Dense(d, name="layout")(layout_in)[:, :, None]  # [B, H, 1, D]
+        frame = jnp.concatenate([robot[:, :, None], fixtures[:, :, None], blocks, layout], axis=2)
+        t = self.cfg.tokens_per_frame
+        types = self.param("type_embedding", nn.initializers.normal(0.02), (1 + t, d))
         frames = self.param("frame_embedding", nn.initializers.normal(0.02), (h, d))
-        frame = frame + types[None, None, _ROBOT:] + frames[None, :, None]  # [B, H, 6, D]
+        frame = frame + types[None, None, _ROBOT:] + frames[None, :, None]  # [B, H, T, D]
         instr = instr + types[_INSTR]
-        tokens = jnp.concatenate([instr, frame.reshape(b, h * TOKENS_PER_FRAME, d)], axis=1)
+        tokens = jnp.concatenate([instr, frame.reshape(b, h * t, d)], axis=1)
         return nn.LayerNorm(name="norm")(tokens)
 
 
@@ -435,12 +454,20 @@ def check_params(params: Params, cfg: ModelConfig, history: int | None = None) -
     h = params["encoders"]["frame_embedding"].shape[0]
     layers = sum(k.startswith("block_") for k in params["backbone"])
     rel = params["encoders"]["block"]["kernel"].shape[0] > BLOCK_FEATURES
-    got = {"width": width, "history": h, "num_layers": layers, "ee_relative": rel}
+    handle_tokens = "handle" in params["encoders"]
+    got = {
+        "width": width,
+        "history": h,
+        "num_layers": layers,
+        "ee_relative": rel,
+        "handle_tokens": handle_tokens,
+    }
     want = {
         "width": cfg.width,
         "history": cfg.history,
         "num_layers": cfg.num_layers,
         "ee_relative": cfg.ee_relative,
+        "handle_tokens": cfg.handle_tokens,
     }
     if got != want:
         raise ValueError(f"params do not match ModelConfig: params have {got}, config says {want}")

@@ -306,3 +306,27 @@ def test_without_absolute_xy_a_shifted_table_looks_the_same(batch):
     assert same(moved_joints, absolute_xy=False, joint_angles=False)
     with pytest.raises(ValueError, match="needs ee_relative"):
         models.ModelConfig.tiny(absolute_xy=False, ee_relative=False)
+
+
+@pytest.mark.parametrize("handle_tokens", [False, True])
+def test_handle_tokens_give_each_handle_its_own_token(batch, handle_tokens):
+    """handle_tokens: a context token per handle, made from that handle's position alone, so a scene
+    that puts known handle places together in a new combination gives tokens seen in training;
+    without it the one layout token changes when any handle moves."""
+    cfg = dataclasses.replace(CFG, handle_tokens=handle_tokens)
+    params = models.init_policy(jax.random.PRNGKey(4), cfg)
+    lay = np.asarray(batch.layout).copy()
+    lay[..., 3:6] += 0.1  # the slider handle (handle 1), in every frame
+    moved = batch.replace(layout=jnp.asarray(lay))
+    tokens = [models.Encoders(cfg).apply({"params": params["encoders"]}, x) for x in (batch, moved)]
+    t, h = cfg.tokens_per_frame, cfg.history
+    assert t == (9 if handle_tokens else 6)
+    assert tokens[0].shape == (B, 1 + t * h, cfg.width)
+    changed = np.flatnonzero(np.any(np.abs(tokens[0] - tokens[1]) > 1e-6, axis=(0, 2)))
+    # after the instruction, each frame is robot, fixtures, 3 blocks, then the layout or 4 handles
+    layout_slot = 5 + (1 if handle_tokens else 0)
+    np.testing.assert_array_equal(changed, [1 + f * t + layout_slot for f in range(h)])
+    other = dataclasses.replace(cfg, handle_tokens=not handle_tokens)
+    with pytest.raises(ValueError, match="handle_tokens"):
+        jax.eval_shape(functools.partial(models.policy_apply, cfg=other), params, batch)
+    assert models.ModelConfig.from_dict({"width": 32}).handle_tokens is False  # checkpoints before it

@@ -8,9 +8,11 @@ The policy is the greedy network policy (bc.greedy_policy) with randomly initial
 --checkpoint), or --policy expert. The evaluator's two programs (start of the chains, a chunk of
 max_steps steps) are compiled ahead of time first, so the compile is timed apart (--no-precompile
 leaves it to the first call, as eval.py does; the end-to-end time counts it either way). A random
-policy fails every chain's first subtask after max_steps steps, so the run is 1 chunk of the 5 a
-chain can take: the best case. `projected_worst_case_s` adds 4 more chunks at the measured chunk
-time: every chain running all 5 subtasks to the step limit (a trained policy lies in between).
+policy fails every chain's first subtask after the settling steps and max_steps more, so the run is
+rollout.SETTLE_STEPS + max_steps steps of the SETTLE_STEPS + 5 * max_steps a chain can take: the
+best case. A chunk stops once every chain has ended, so the time is counted per step run;
+`projected_worst_case_s` adds the steps up to that worst case at the measured time per step: every
+chain running all 5 subtasks to the step limit (a trained policy lies in between).
 """
 
 from __future__ import annotations
@@ -46,13 +48,13 @@ def _find_jitted(fn, names=("begin", "chunk"), depth=3) -> dict:
     return found
 
 
-def _run_counting_chunks(run, lead, key, setups, max_steps):
-    """run(*lead, key, ...) with its progress lines captured: (completed, chunks run)."""
+def _run_counting_steps(run, lead, key, setups):
+    """run(*lead, key, ...) with its progress lines captured: (completed, control steps run)."""
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         completed = np.asarray(run(*lead, key, *setups, progress=True))
     steps = re.findall(r"steps (\d+)/", buf.getvalue())
-    return completed, (int(steps[-1]) // max_steps if steps else None)
+    return completed, (int(steps[-1]) if steps else None)
 
 
 def main(argv=None) -> int:
@@ -72,7 +74,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     t_imports = time.perf_counter()
 
-    from rftf_jax import bc, evaluate, models
+    from rftf_jax import bc, evaluate, models, rollout
     from rftf_jax.envs import make_env
 
     import_s = time.perf_counter() - T_START
@@ -139,7 +141,7 @@ def main(argv=None) -> int:
     benchlib.gate()
     before = benchlib.compile_snapshot()
     t0 = time.perf_counter()
-    completed, chunks = _run_counting_chunks(run, lead, key, setups, args.max_steps)
+    completed, steps = _run_counting_steps(run, lead, key, setups)
     run_s = time.perf_counter() - t0
     run_compiles = benchlib.compile_delta(before)
     end_to_end_s = time.perf_counter() - T_START - benchlib.GATE.waited_s
@@ -155,22 +157,20 @@ def main(argv=None) -> int:
     steady = []
     for r in range(args.reps):
         t0 = time.perf_counter()
-        c2, n2 = _run_counting_chunks(
-            run, lead, jax.random.PRNGKey(args.seed + 1 + r), setups, args.max_steps
-        )
-        steady.append(
-            {"run_s": round(time.perf_counter() - t0, 3), "chunks": n2, "avg_len": float(c2.mean())}
-        )
+        c2, n2 = _run_counting_steps(run, lead, jax.random.PRNGKey(args.seed + 1 + r), setups)
+        steady.append({"run_s": round(time.perf_counter() - t0, 3), "steps": n2, "avg_len": float(c2.mean())})
     profile = None
     if args.profile:
         with jax.profiler.trace(args.profile, create_perfetto_trace=True):
-            _run_counting_chunks(run, lead, jax.random.PRNGKey(args.seed + 99), setups, args.max_steps)
+            _run_counting_steps(run, lead, jax.random.PRNGKey(args.seed + 99), setups)
         profile = {"dir": args.profile, "summary": benchlib.summarize_trace(args.profile)}
 
-    # The run's time less any compile in it, over the chunks it ran.
+    # The run's time less any compile in it, per control step it ran (a chunk is max_steps of them).
     exec_s = run_s - run_compiles["backend_compile_s"] - run_compiles["trace_s"] - run_compiles["to_mlir_s"]
-    chunk_s = exec_s / chunks if chunks else None
-    env_steps = args.num_sequences * args.max_steps * (chunks or 0)
+    chunk_s = exec_s / steps * args.max_steps if steps else None
+    env_steps = args.num_sequences * (steps or 0)
+    worst_steps = rollout.SETTLE_STEPS + evaluate.CHAIN_LENGTH * args.max_steps
+    worst_s = end_to_end_s + (worst_steps - steps) * chunk_s / args.max_steps if steps else None
     result = {
         "benchmark": "eval_chains",
         "meta": benchlib.meta(),
@@ -189,8 +189,9 @@ def main(argv=None) -> int:
             "end_to_end_s: from process start (imports included) to the chains' results, compile "
             "included, less any wait for the runner's go (gate_wait_s).",
             "A chain ends at its first failed subtask; with random parameters that is the first, after "
-            "max_steps steps, so the run is 1 chunk (best case). projected_worst_case_s adds the chunks "
-            "up to 5 at chunk_s (all chains running every subtask to the step limit).",
+            "the settling steps and max_steps more (best case). chunk_s is the time per step run times "
+            "max_steps; projected_worst_case_s adds the steps up to settling + 5 * max_steps at that "
+            "rate (all chains running every subtask to the step limit).",
         ],
         "timeline_s": {
             "imports": round(import_s, 3),
@@ -203,19 +204,16 @@ def main(argv=None) -> int:
         "compile_in_run": run_compiles,
         "gate_wait_s": round(benchlib.GATE.waited_s, 3),
         "end_to_end_s": round(end_to_end_s, 3),
-        "chunks_run": chunks,
+        "steps_run": steps,
+        "chunks_run": None if steps is None else round(steps / args.max_steps, 3),
         "chunk_s": None if chunk_s is None else round(chunk_s, 3),
         "env_steps": env_steps,
-        "env_steps_per_s": round(env_steps / exec_s, 1) if chunks else None,
-        "projected_worst_case_s": (
-            round(end_to_end_s + (evaluate.CHAIN_LENGTH - chunks) * chunk_s, 3) if chunk_s else None
-        ),
+        "env_steps_per_s": round(env_steps / exec_s, 1) if steps else None,
+        "projected_worst_case_s": None if worst_s is None else round(worst_s, 3),
         "goal": {
             "target_s": GOAL_S,
             "end_to_end_met": end_to_end_s < GOAL_S,
-            "worst_case_met": (end_to_end_s + (evaluate.CHAIN_LENGTH - chunks) * chunk_s < GOAL_S)
-            if chunk_s
-            else None,
+            "worst_case_met": None if worst_s is None else worst_s < GOAL_S,
         },
         "steady_runs": steady,
         "memory_stats": benchlib.memory_stats(),
@@ -225,7 +223,7 @@ def main(argv=None) -> int:
     print(
         f"{args.num_sequences} chains x {args.max_steps} steps: end to end {end_to_end_s:.1f} s "
         f"(imports {import_s:.1f}, setup {setup_s:.1f}, precompile {precompile_s:.1f}, run {run_s:.1f}; "
-        f"{chunks} chunk(s), {chunk_s if chunk_s is None else round(chunk_s, 2)} s each); "
+        f"{steps} steps, {chunk_s if chunk_s is None else round(chunk_s, 2)} s a chunk); "
         f"projected worst case {result['projected_worst_case_s']} s; avg len {summary['avg_len']:.3f}",
         file=sys.stderr,
         flush=True,

@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from rftf_jax import evaluate, experts, jaxcache
+    from rftf_jax import evaluate, experts, jaxcache, rollout
     from rftf_jax.envs import make_env
     from rftf_jax.tasks import rules, symbolic
 
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     trace = [jax.tree.map(np.asarray, record(cs))]
     key = jax.random.PRNGKey(args.seed + 1)  # the noise-free expert draws no randomness per step
     t0 = time.perf_counter()
-    limit = int(lengths.max()) * args.max_steps
+    limit = rollout.SETTLE_STEPS + int(lengths.max()) * args.max_steps  # the chains settle first
     for t in range(limit):
         key, k = jax.random.split(key)
         cs = step((), cs, k)

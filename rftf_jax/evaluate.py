@@ -5,6 +5,12 @@ step counter. A subtask succeeds when its rule fires against that start state; t
 then begins from the state reached. A subtask that has not succeeded after `max_steps` steps ends its
 chain. The policy is the same (init, act) pair as in `rftf_jax.rollout`; its carry is re-initialised at
 every new subtask. Instructions come from the evaluation phrasings only.
+
+A chain starts from the reset state settled by `rollout.SETTLE_STEPS` resting steps, as demonstrations
+and fine-tuning do; they are the first steps the chunks take (`ChainState.settling`), so the start
+program holds no physics step and only the chunk program compiles one. A chunk (up to `max_steps`
+steps, a `lax.while_loop`) stops once every chain has ended, so the steps that the settling pushes
+past a chunk's end, and the rest of the chunk in which the last chain ends, cost nothing.
 """
 
 from __future__ import annotations
@@ -45,6 +51,9 @@ class ChainState:
       done: [] bool, the chain has ended (a failure, or all `length` done).
       length: [] int32, subtasks in this chain (5 in CALVIN; 1 for single-task evaluation; 0 for
         padding, ended from the start).
+      settling: [] int32, resting steps left before the first subtask begins; while > 0 a step
+        rests (`rollout.settle`'s action) and counts for nothing.
+      init_key: [2] the key the policy's carry is first initialised with, at the settled state.
     """
 
     env: EnvState
@@ -56,6 +65,8 @@ class ChainState:
     steps: jax.Array
     done: jax.Array
     length: jax.Array
+    settling: jax.Array
+    init_key: jax.Array
 
 
 def advance(index, steps, done, succeeded, max_steps: int, chain_length: int = CHAIN_LENGTH):
@@ -136,11 +147,12 @@ def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
     def start(params, key, scene_id, codes, tasks, length, phrasings):
         init, _ = policy_fn(params)
         k_reset, k_phr, k_init = jax.random.split(key, 3)
-        # settled as in demonstrations and fine-tuning: the rules that ask what a block touched at the
-        # start (lift, push) cannot hold against the unsettled reset state (`rollout.settle`)
-        s0 = rollout.settle(env, env.reset(k_reset, scene_id, codes), rollout.SETTLE_STEPS)
+        s0 = env.reset(k_reset, scene_id, codes)
         sampled = instructions.sample_phrasing_ids(k_phr, tasks, eval_ids, eval_counts)
         phrasings = jnp.where(phrasings < 0, sampled, phrasings)
+        # policy and start_info are placeholders until the settling steps end (`one_step`); settled
+        # as in demonstrations and fine-tuning, because the rules that ask what a block touched at the
+        # start (lift, push) cannot hold against the unsettled reset state (`rollout.settle`)
         return ChainState(
             env=s0,
             policy=init(k_init, tasks[0], s0),
@@ -151,6 +163,8 @@ def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
             steps=jnp.int32(0),
             done=length <= 0,
             length=length,
+            settling=jnp.int32(rollout.SETTLE_STEPS),
+            init_key=k_init,
         )
 
     def one_step(params, c: ChainState, key) -> ChainState:
@@ -159,22 +173,29 @@ def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
         i = jnp.minimum(c.index, CHAIN_LENGTH - 1)
         task, phrasing = c.tasks[i], c.phrasings[i]
         action, pcarry = act(k_act, task, phrasing, c.env, c.policy)
-        nxt = env.step(c.env, action)
+        settling = c.settling > 0
+        settled = c.settling == 1  # the state after this step is the first subtask's start
+        nxt = env.step(c.env, rollout.settling_action(env, settling, action))
+        nxt = nxt.replace(step=jnp.where(settled, jnp.zeros_like(nxt.step), nxt.step))
         ok = rules.success(task, c.start_info, nxt.info) & ~nxt.diverged
-        index, steps, done, switched = advance(c.index, c.steps, c.done, ok, max_steps, c.length)
+        index, steps, done, switched = advance(c.index, c.steps, c.done | settling, ok, max_steps, c.length)
+        done = jnp.where(settling, c.done, done)
         live = ~c.done
         new_env = where_state(live, nxt, c.env)
         next_task = c.tasks[jnp.minimum(index, CHAIN_LENGTH - 1)]
-        fresh = init(k_init, next_task, nxt)
-        policy = jax.tree.map(lambda f, p: jnp.where(switched, f, p), fresh, pcarry)
-        policy = jax.tree.map(lambda p, old: jnp.where(live, p, old), policy, c.policy)
-        start_info = jax.tree.map(lambda a, b: jnp.where(switched, a, b), nxt.info, c.start_info)
+        fresh = init(jnp.where(settled, c.init_key, k_init), next_task, nxt)
+        begins = switched | settled
+        pick = lambda pred, a, b: jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
+        policy = pick(begins, fresh, pick(settling, c.policy, pcarry))
+        policy = pick(live, policy, c.policy)
+        start_info = pick(begins, nxt.info, c.start_info)
         return c.replace(
-            env=new_env, policy=policy, index=index, start_info=start_info, steps=steps, done=done
-        )
+            env=new_env, policy=policy, index=index, start_info=start_info, steps=steps, done=done,
+            settling=jnp.maximum(c.settling - 1, 0),
+        )  # fmt: skip
 
     # One start program for every call: per-chain keys [N, 2] (one key is split outside), lengths and
-    # phrasings always given; each variant compiled anew (17-22 s on the 2-core CPU).
+    # phrasings always given; each variant compiled anew.
     @jax.jit
     def begin(params, keys, scene_ids, codes, tasks, lengths, phrasings):
         env.check_batch(scene_ids.shape[0])
@@ -194,8 +215,9 @@ def make_chain_stepper(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int = 
 
     Returns (begin, step):
       begin(params, keys [N, 2], scene_ids [N], init_codes [N, 8], tasks [N, 5], lengths [N],
-        phrasings [N, 5]) -> ChainState [N] (settled reset, as the evaluator starts);
-      step(params, chain_state, key) -> ChainState [N], one control step of every chain.
+        phrasings [N, 5]) -> ChainState [N] (the reset, as the evaluator starts);
+      step(params, chain_state, key) -> ChainState [N], one control step of every chain (the first
+        `rollout.SETTLE_STEPS` settle the reset).
     """
     begin, step = _chain_fns(env, policy_fn, max_steps)
     return begin, jax.jit(step)
@@ -211,12 +233,22 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
     begin, step = _chain_fns(env, policy_fn, max_steps)
 
     @functools.partial(jax.jit, donate_argnums=1)
-    def chunk(params, cs: ChainState, key) -> ChainState:
-        def body(c, k):
-            return step(params, c, k), None
+    def chunk(params, cs: ChainState, key) -> tuple[ChainState, jax.Array]:
+        """Up to max_steps steps of every chain -> (ChainState [N], steps run [] int32). It stops
+        once every chain has ended, so the chunk that the last chain ends in (and the one that only
+        the settling steps spill into) costs only the steps it needs."""
+        keys = jax.random.split(key, max_steps)
 
-        cs, _ = jax.lax.scan(body, cs, jax.random.split(key, max_steps))
-        return cs
+        def body(carry):
+            t, c = carry
+            return t + 1, step(params, c, keys[t])
+
+        def going(carry):
+            t, c = carry
+            return (t < max_steps) & ~jnp.all(c.done)
+
+        t, cs = jax.lax.while_loop(going, body, (jnp.int32(0), cs))
+        return cs, t
 
     def run(
         params, key, scene_ids, codes, tasks, progress: bool = False, lengths=None, phrasings=None,
@@ -246,14 +278,17 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
             jnp.asarray(phrasings, jnp.int32),
         )
         t0 = time.perf_counter()
-        chunks = int(jnp.max(cs.length))  # one chunk of max_steps per subtask of the longest chain
-        for n in range(chunks):
+        # one chunk of max_steps per subtask of the longest chain, and enough for the settling steps
+        chunks = int(jnp.max(cs.length)) + -(-rollout.SETTLE_STEPS // max_steps)
+        ran = 0
+        for _ in range(chunks):
             key, k = jax.random.split(key)
-            cs = chunk(params, cs, k)
+            cs, t = chunk(params, cs, k)
+            ran += int(t)
             if progress:
                 done = int(jnp.sum(cs.done))
                 print(
-                    f"\r  steps {(n + 1) * max_steps}/{chunks * max_steps}  "
+                    f"\r  steps {ran}/{chunks * max_steps}  "
                     f"chains ended {done}/"
                     f"{cs.done.shape[0]}  {time.perf_counter() - t0:.0f} s",
                     end="",

@@ -158,7 +158,7 @@ def episode(
         begin = t == settle_steps
         state, pcarry, start_info = _begin(begin, init, k_init, task_id, state, pcarry, start_info)
         action, pcarry_next = act(k, task_id, phrasing_id, state, pcarry)
-        nxt = env.step(state, _executed(env, t < settle_steps, perturb(k, action, exec_noise)))
+        nxt = env.step(state, settling_action(env, t < settle_steps, perturb(k, action, exec_noise)))
         ok = rules.success(task_id, start_info, nxt.info) & ~nxt.diverged & (t >= settle_steps)
         live = ~done
         state = where_state(live, nxt, state)
@@ -201,7 +201,8 @@ def _rest_action(env: PlaytableEnv) -> jax.Array:
     return jnp.zeros(size, jnp.float32).at[-1].set(1.0)
 
 
-def _executed(env: PlaytableEnv, settling: jax.Array, action: jax.Array) -> jax.Array:
+def settling_action(env: PlaytableEnv, settling: jax.Array, action: jax.Array) -> jax.Array:
+    """The resting action where `settling` (bool), else `action` (the settling steps of a scan)."""
     return jnp.where(settling, _rest_action(env), action)
 
 
@@ -265,7 +266,7 @@ def _prefixed_episode(
         k_act, k_new = jax.random.split(k)
         task_now, phr_now = current(stage)
         action, pcarry_next = act(k_act, task_now, phr_now, state, pcarry)
-        nxt = env.step(state, _executed(env, settling, perturb(k_act, action, exec_noise)))
+        nxt = env.step(state, settling_action(env, settling, perturb(k_act, action, exec_noise)))
         ok = rules.success(task_now, start_info, nxt.info) & ~nxt.diverged & ~settling
         live = ~done
         recording = live & ~settling & (stage >= n_prefix)

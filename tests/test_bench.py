@@ -147,19 +147,24 @@ def test_finetune_budget_runs_its_ahead_of_time_iteration(tmp_path):
 
 
 def test_eval_chains_precompiles_the_evaluator_it_runs(tmp_path):
-    """bench/eval_chains.py at 2 chains x 3 steps with the tiny network: the ahead-of-time compiled
+    """bench/eval_chains.py at 2 chains x 4 steps with the tiny network: the ahead-of-time compiled
     start and chunk take the arguments the evaluator's run gives them (this broke on the GPU once,
-    when the start program began taking per-chain keys, lengths and phrasings)."""
+    when the start program began taking per-chain keys, lengths and phrasings). Both chains fail
+    their first subtask at the limit, after the settling steps, inside the second chunk, which
+    stops there."""
     import subprocess
 
+    from rftf_jax.rollout import SETTLE_STEPS
+
     out = tmp_path / "eval.json"
-    argv = ["--tiny", "--num-sequences", "2", "--max-steps", "3", "--out", str(out)]
+    argv = ["--tiny", "--num-sequences", "2", "--max-steps", "4", "--out", str(out)]
     done = subprocess.run([sys.executable, str(BENCH / "eval_chains.py"), *argv],
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(out.read_text())
     assert result["compile"]["precompiled"] is True
     assert result["results"]["avg_len"] == 0.0
+    assert result["steps_run"] == SETTLE_STEPS + 4
 
 
 def test_expert_chains_reports_every_failure(tmp_path):

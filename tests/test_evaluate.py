@@ -7,7 +7,7 @@ import pytest
 from test_env import INIT
 from test_rollout import press_init
 
-from rftf_jax import evaluate
+from rftf_jax import evaluate, rollout
 from rftf_jax.envs import make_env, scripted
 from rftf_jax.tasks import TASK_NAMES
 
@@ -72,21 +72,26 @@ def completed():
     begin, step = evaluate.make_chain_stepper(env, lambda _: (press_init, periodic_press), MAX_STEPS)
     keys, _ = evaluate.chain_keys(jax.random.PRNGKey(0), 3)
     cs = begin((), keys, *args, one, jnp.full((3, 5), -1, jnp.int32))
-    for t in range(MAX_STEPS):
+    for t in range(rollout.SETTLE_STEPS + MAX_STEPS):
         cs = step((), cs, jax.random.PRNGKey(t))
+        if t == rollout.SETTLE_STEPS - 1:
+            at_start = jax.tree.map(np.asarray, cs)
     stepped = (single, np.asarray(cs.index), np.asarray(cs.done))
-    return first, again, np.asarray(tasks), short, stepped
+    # the state `rollout.settle` gives from each chain's reset, as demonstrations and fine-tuning start
+    resets = jax.vmap(lambda k, sc, c: env.reset(jax.random.split(k, 3)[0], sc, c))(keys, *args[:2])
+    settled = jax.jit(jax.vmap(lambda s: rollout.settle(env, s, rollout.SETTLE_STEPS)))(resets)
+    return first, again, np.asarray(tasks), short, stepped, (at_start, jax.tree.map(np.asarray, settled))
 
 
 def test_chains_advance_on_success_and_stop_on_failure(completed):
-    done, _, _, _, _ = completed
+    done, *_ = completed
     # on, off, on succeed, open_drawer times out; open_drawer fails at once; the second
     # turn_on_led starts with the LED on, so it can never fire
     assert done.tolist() == [3, 0, 1]
 
 
 def test_same_seed_same_numbers(completed):
-    done, again, tasks, _, _ = completed
+    done, again, tasks, *_ = completed
     np.testing.assert_array_equal(done, again)
     out = evaluate.summarize(done, tasks)
     assert out["L1"] == pytest.approx(2 / 3) and out["L3"] == pytest.approx(1 / 3)
@@ -94,13 +99,13 @@ def test_same_seed_same_numbers(completed):
 
 
 def test_chain_lengths_end_chains_early(completed):
-    _, _, _, short, _ = completed
+    short = completed[3]
     assert short.tolist() == [2, 0, 1]
 
 
 def test_the_stepper_ends_each_chain_where_the_evaluator_does(completed):
     """`make_chain_stepper`, stepped by hand, agrees with the evaluator it shares its parts with."""
-    *_, (single, index, ended) = completed
+    single, index, ended = completed[4]
     assert single.tolist() == [1, 0, 1]  # as test_chains_advance_on_success_and_stop_on_failure's firsts
     np.testing.assert_array_equal(index, single)
     assert ended.all()
@@ -142,3 +147,14 @@ def test_single_task_success_reads_only_the_real_episodes():
     assert seen["phrasings"][:4, 0].tolist() == [9, 10, 11, 12]
     assert res["success"] == [True, False, False, True] and res["diverged"] == 1 and res["episodes"] == 4
     assert res["per_task"] == {TASK_NAMES[4]: 0.5, TASK_NAMES[7]: 0.5} and res["mean_task_success"] == 0.5
+
+
+def test_chains_start_from_the_settled_reset(completed):
+    """The first SETTLE_STEPS steps of a chain rest and count for nothing; after them the chain holds
+    the state `rollout.settle` makes (step counter 0) as its first subtask's start."""
+    cs, settled = completed[5]
+    assert (cs.settling == 0).all() and (cs.index == 0).all() and (cs.steps == 0).all() and not cs.done.any()
+    np.testing.assert_array_equal(cs.env.step, 0)
+    np.testing.assert_allclose(cs.env.data.qpos, settled.data.qpos, atol=1e-6)
+    np.testing.assert_allclose(cs.start_info.block_pos, settled.info.block_pos, atol=1e-6)
+    np.testing.assert_allclose(cs.env.info.block_pos, settled.info.block_pos, atol=1e-6)

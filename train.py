@@ -59,7 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--value", default=None, help="ppo: value-model checkpoint")
     parser.add_argument("--reward", default="dense", choices=("dense", "sparse"), help="ppo: reward")
     parser.add_argument(
-        "--preset", default="paper", choices=("paper", "paper-rel", "tiny"), help="value: model/training size"
+        "--preset",
+        default="paper",
+        choices=("paper", "paper-rel", "paper-handles", "tiny"),
+        help="model and training sizes (rftf_jax/pipeline.py, PRESETS)",
     )
     parser.add_argument(
         "--devices", default="1", help="ppo, all: devices to split the env batch over: N or 'all' (default 1)"

@@ -164,7 +164,26 @@ def _paper_rel() -> Preset:
     )
 
 
-PRESETS: dict[str, Callable[[], Preset]] = {"tiny": _tiny, "paper": _paper, "paper-rel": _paper_rel}
+def _paper_handles() -> Preset:
+    # The paper preset with one token per fixture handle for the policy and the value model
+    # (`ModelConfig.handle_tokens`). D's handles each sit where some training scene has them, in a
+    # combination none has; one token for all four makes that a new input. On the 2-core CPU
+    # (bench/bc_check.py, ABC -> D, open_drawer, move_slider_left, turn_on_led, 16 episodes a cell,
+    # session 27) it lifted success in D with evaluation phrasings from 0.21 to 0.92 (BC seed 0) and
+    # from 0.38 to 0.73 (seed 1); not yet run at paper size.
+    p = _paper()
+    m = dataclasses.replace(p.bc.model, handle_tokens=True)
+    return dataclasses.replace(
+        p, bc=dataclasses.replace(p.bc, model=m), value=dataclasses.replace(p.value, model=m)
+    )
+
+
+PRESETS: dict[str, Callable[[], Preset]] = {
+    "tiny": _tiny,
+    "paper": _paper,
+    "paper-rel": _paper_rel,
+    "paper-handles": _paper_handles,
+}
 
 
 def get_preset(name: str, seed: int = 0) -> Preset:

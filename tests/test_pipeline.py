@@ -130,6 +130,10 @@ def test_presets():
     no_xy = dataclasses.replace(paper.bc.model, absolute_xy=False)
     assert rel.bc.model == rel.value.model == no_xy
     assert rel.bc.seed == 3 and dataclasses.replace(rel, bc=paper.bc, value=paper.value) == paper
+    # paper-handles: the paper preset but for a token per fixture handle (policy and value alike)
+    hnd = pipeline.get_preset("paper-handles")
+    assert hnd.bc.model == hnd.value.model == dataclasses.replace(paper.bc.model, handle_tokens=True)
+    assert dataclasses.replace(hnd, bc=paper.bc, value=paper.value) == paper
 
 
 def test_train_py_offers_every_preset():
@@ -137,7 +141,7 @@ def test_train_py_offers_every_preset():
     import re
 
     text = (Path(__file__).parent.parent / "train.py").read_text()
-    offered = re.search(r'"--preset", default="paper", choices=\(([^)]*)\)', text).group(1)
+    offered = re.search(r'"--preset",\s*default="paper",\s*choices=\(([^)]*)\)', text).group(1)
     assert sorted(x.strip().strip('"') for x in offered.split(",")) == sorted(pipeline.PRESETS)
 
 

@@ -111,6 +111,8 @@ class ModelConfig:
         each sit where some training scene has them, in a combination none has (CALVIN's D against
         A, B, C), then gives tokens seen in training, where the single token is a new input.
         Different parameter shapes (`check_params`); checkpoints saved before the field load False.
+        On the CPU, BC in ABC scored in D on three fixture tasks: 0.82 against 0.29 over two seeds
+        (docs/results.md, session 27); the `paper-handles` preset.
     """
 
     width: int = 128

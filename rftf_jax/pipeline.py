@@ -170,7 +170,8 @@ def _paper_handles() -> Preset:
     # combination none has; one token for all four makes that a new input. On the 2-core CPU
     # (bench/bc_check.py, ABC -> D, open_drawer, move_slider_left, turn_on_led, 16 episodes a cell,
     # session 27) it lifted success in D with evaluation phrasings from 0.21 to 0.92 (BC seed 0) and
-    # from 0.38 to 0.73 (seed 1); not yet run at paper size.
+    # from 0.38 to 0.73 (seed 1), and all eight fixture tasks from 0.36 to 0.55 (seed 0; the
+    # lightbulb 0 either way); not yet run at paper size.
     p = _paper()
     m = dataclasses.replace(p.bc.model, handle_tokens=True)
     return dataclasses.replace(

@@ -185,10 +185,9 @@ def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
         next_task = c.tasks[jnp.minimum(index, CHAIN_LENGTH - 1)]
         fresh = init(jnp.where(settled, c.init_key, k_init), next_task, nxt)
         begins = switched | settled
-        pick = lambda pred, a, b: jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
-        policy = pick(begins, fresh, pick(settling, c.policy, pcarry))
-        policy = pick(live, policy, c.policy)
-        start_info = pick(begins, nxt.info, c.start_info)
+        where = rollout.tree_where
+        policy = where(live, where(begins, fresh, where(settling, c.policy, pcarry)), c.policy)
+        start_info = where(begins, nxt.info, c.start_info)
         return c.replace(
             env=new_env, policy=policy, index=index, start_info=start_info, steps=steps, done=done,
             settling=jnp.maximum(c.settling - 1, 0),

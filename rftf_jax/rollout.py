@@ -90,7 +90,9 @@ class Episodes:
     diverged: jax.Array | None = None
 
 
-def _select(pred, a, b):
+def tree_where(pred, a, b):
+    """`a` where `pred` (a scalar bool) else `b`, leaf by leaf over two pytrees of one structure (a
+    policy carry, an info); env states go through `envs.where_state`."""
     return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
 
 
@@ -162,7 +164,7 @@ def episode(
         ok = rules.success(task_id, start_info, nxt.info) & ~nxt.diverged & (t >= settle_steps)
         live = ~done
         state = where_state(live, nxt, state)
-        pcarry = _select(live, pcarry_next, pcarry)
+        pcarry = tree_where(live, pcarry_next, pcarry)
         out = (state.obs, action, live, live & ok)
         return (state, pcarry, start_info, done | ok), out
 
@@ -210,8 +212,8 @@ def _begin(begin, init, k_init, task_id, state, pcarry, start_info):
     """At the settled state (`begin`): its step counter set to 0, the policy's carry initialised from
     it, and its info kept as the rules' start state."""
     state = state.replace(step=jnp.where(begin, jnp.zeros_like(state.step), state.step))
-    pcarry = _select(begin, init(k_init, task_id, state), pcarry)
-    return state, pcarry, _select(begin, state.info, start_info)
+    pcarry = tree_where(begin, init(k_init, task_id, state), pcarry)
+    return state, pcarry, tree_where(begin, state.info, start_info)
 
 
 def settle(env: PlaytableEnv, state: EnvState, n: int) -> EnvState:
@@ -277,10 +279,10 @@ def _prefixed_episode(
         begins = switched & (stage >= n_prefix)
         t_start = jnp.where(begins, t + 1, t_start)
         fresh = init(k_new, current(stage)[0], nxt)
-        pcarry_next = _select(switched, fresh, pcarry_next)
-        start_info = _select(switched, nxt.info, start_info)
+        pcarry_next = tree_where(switched, fresh, pcarry_next)
+        start_info = tree_where(switched, nxt.info, start_info)
         state = where_state(live, nxt, state)
-        pcarry = _select(live, pcarry_next, pcarry)
+        pcarry = tree_where(live, pcarry_next, pcarry)
         done = done | ok_main | (n_rec >= horizon)
         out = (state.obs, action, ok_main)
         return (state, pcarry, stage, start_info, n_rec, t_start, done), out

@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--preset",
         default="paper",
-        choices=("paper", "paper-rel", "paper-handles", "tiny"),
+        choices=("paper", "paper-rel", "paper-handles", "paper-mix", "tiny"),
         help="model and training sizes (rftf_jax/pipeline.py, PRESETS)",
     )
     parser.add_argument(

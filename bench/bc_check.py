@@ -47,6 +47,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-absolute-xy", action="store_true", help="models.ModelConfig(absolute_xy=False)")
     p.add_argument("--no-joints", action="store_true", help="models.ModelConfig(joint_angles=False)")
     p.add_argument("--handle-tokens", action="store_true", help="models.ModelConfig(handle_tokens=True)")
+    p.add_argument("--layout-mix", type=float, default=0.0, help="bc.BCConfig.layout_mix (probability)")
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--seed", type=int, default=0, help="demonstrations (and BC unless --bc-seed)")
     p.add_argument("--bc-seed", type=int, default=None, help="BC's init and batches, and the evaluation")
@@ -105,11 +106,12 @@ def main(argv=None) -> int:
     clip = None if args.clip_norm.lower() == "none" else float(args.clip_norm)
     bcfg = bc.BCConfig(batch=256, lr=args.lr, steps=args.steps, save_every=args.steps, seed=bc_seed,
                        model=mcfg, mean_weight=weight, schedule=args.schedule, clip_norm=clip,
-                       gripper_lookahead=args.gripper_lookahead)  # fmt: skip
+                       gripper_lookahead=args.gripper_lookahead, layout_mix=args.layout_mix)  # fmt: skip
     obs = ("abs" if args.absolute_obs else "rel") + ("_noxy" if args.no_absolute_xy else "")
     obs += ("_nojoints" if args.no_joints else "") + ("_handles" if args.handle_tokens else "")
     opt = f"{args.schedule}_clip{args.clip_norm}"
     opt += f"_ga{args.gripper_lookahead}" if args.gripper_lookahead else ""
+    opt += f"_mix{args.layout_mix:g}" if args.layout_mix else ""
     ckpt = out / f"bc_{obs}_{opt}_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}_seed{bc_seed}_{path.name}"
     bc_info = bc.train_bc(bcfg, path, ckpt)
     params, _ = bc.load_policy(ckpt)

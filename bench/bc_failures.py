@@ -1,8 +1,11 @@
-"""Where does a policy fail on a block task? Greedy single-task episodes, then per-episode facts read
-off the trajectory: how close the tcp came to the task's block, when the gripper first closed and how
-far from the block, the narrowest grip, how high the block rose, and the tcp's yaw.
+"""Where does a policy fail on a task? Greedy single-task episodes, then per-episode facts read off
+the trajectory. Block tasks: how close the tcp came to the task's block, when the gripper first closed
+and how far from the block, the narrowest grip, how high the block rose, and the tcp's yaw. Fixture
+tasks (slider, drawer, LED button, lightbulb switch): how close the tcp came to the fixture's handle
+and when, the tcp's offset from the handle there, and how far the fixture's joint travelled.
 
     python bench/bc_failures.py --checkpoint runs/bc_check/bc_rel_... --task lift_red_block_table
+    python bench/bc_failures.py --checkpoint ... --task turn_off_lightbulb --scene D
 
 Prints one line per episode and writes --out (JSON) if given. ~3 min on 2 CPU cores for 12 episodes.
 """
@@ -14,11 +17,14 @@ import sys
 
 import benchlib  # puts the repo root on sys.path
 
+# fixture name in a task's name -> (its handle's index in the layout, its joint's index in scene_obs)
+_FIXTURES = {"slider": (1, 0), "drawer": (0, 1), "led": (2, 2), "lightbulb": (3, 3)}
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, help="a BC (or fine-tuned) policy checkpoint")
-    p.add_argument("--task", required=True, help="a block task, e.g. lift_red_block_table")
+    p.add_argument("--task", required=True, help="a block or fixture task, e.g. lift_red_block_table")
     p.add_argument("--scene", default="A")
     p.add_argument("--episodes", type=int, default=12)
     p.add_argument("--horizon", type=int, default=360)
@@ -39,8 +45,10 @@ def main(argv=None) -> int:
 
     jaxcache.enable()
     colors = [c for c in COLORS if f"_{c}_" in args.task]
-    if args.task not in symbolic.TASK_IDS or not colors:
-        p.error(f"{args.task!r} is not a block task")
+    # the fixture a task moves: (its handle in the layout's order, its joint in scene_obs)
+    fixture = next((v for k, v in _FIXTURES.items() if k in args.task), None) if not colors else None
+    if args.task not in symbolic.TASK_IDS or not (colors or fixture):
+        p.error(f"{args.task!r} is not a block or fixture task")
     try:
         params, mcfg = bc.load_policy(args.checkpoint)
     except (FileNotFoundError, ValueError) as err:
@@ -52,9 +60,27 @@ def main(argv=None) -> int:
         [symbolic.TASK_IDS[args.task]], split=args.split,
     )  # fmt: skip
     eps = jax.tree.map(np.asarray, run(jax.random.PRNGKey(args.seed + 1), *setups)[0])
-    b0 = NUM_FIXTURES + 6 * COLORS.index(colors[0])  # the block's scene_obs: pos (3), euler (3)
     rows = []
-    for i in range(args.episodes):
+    for i in range(args.episodes) if fixture else ():
+        n = int(eps.length[i])
+        robot, scene = eps.robot_obs[i, : n + 1], eps.scene_obs[i, : n + 1]
+        handle = eps.layout[i, : n + 1].reshape(n + 1, -1, 3)[:, fixture[0]]
+        offset = robot[:, :3] - handle
+        dist = np.linalg.norm(offset, axis=-1)
+        t = int(dist.argmin())
+        joint = scene[:, fixture[1]]
+        rows.append({
+            "success": bool(eps.success[i]), "length": n,
+            "min_dist": round(float(dist.min()), 4), "t_min_dist": t,
+            "offset_at_min": [round(float(v), 3) for v in offset[t]],
+            "handle": [round(float(v), 3) for v in handle[0]],
+            "tcp_end": [round(float(v), 3) for v in robot[-1, :3]],
+            "joint_start": round(float(joint[0]), 4), "joint_end": round(float(joint[-1]), 4),
+            "joint_travel": round(float(np.abs(joint - joint[0]).max()), 4),
+        })  # fmt: skip
+        print(i, rows[-1])
+    b0 = NUM_FIXTURES + 6 * COLORS.index(colors[0]) if colors else 0  # the block's pos (3), euler (3)
+    for i in range(args.episodes) if colors else ():
         n = int(eps.length[i])
         robot, scene, grip = eps.robot_obs[i, : n + 1], eps.scene_obs[i, : n + 1], eps.actions[i, :n, -1]
         block = scene[:, b0 : b0 + 3]
@@ -72,9 +98,17 @@ def main(argv=None) -> int:
             "block_yaw_start": round(float(scene[0, b0 + 5]), 2),
         })  # fmt: skip
         print(i, rows[-1])
-    never = sum(r["t_first_close"] is None and not r["success"] for r in rows)
-    summary = {"success": sum(r["success"] for r in rows), "failed_never_closed": never}
-    print(f"{summary['success']} of {args.episodes} succeed; {never} failures never close the gripper")
+    summary = {"success": sum(r["success"] for r in rows)}
+    if colors:
+        summary["failed_never_closed"] = sum(r["t_first_close"] is None and not r["success"] for r in rows)
+        print(f"{summary['success']} of {args.episodes} succeed; "
+              f"{summary['failed_never_closed']} failures never close the gripper")  # fmt: skip
+    else:
+        fails = [r for r in rows if not r["success"]]
+        med = float(np.median([r["min_dist"] for r in fails])) if fails else None
+        summary["failed_median_min_dist"] = med
+        print(f"{summary['success']} of {args.episodes} succeed; failures came within a median "
+              f"{summary['failed_median_min_dist']} m of the handle")  # fmt: skip
     if args.out:
         result = {"benchmark": "bc_failures", "meta": benchlib.meta(), "settings": vars(args)}
         benchlib.write_json(args.out, {**result, "summary": summary, "episodes": rows})

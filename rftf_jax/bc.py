@@ -20,15 +20,18 @@ step's action.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from rftf_jax import checkpoint, data, distributions, models, parallel
-from rftf_jax.tasks import instructions
+from rftf_jax.envs import layouts
+from rftf_jax.tasks import instructions, symbolic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +59,11 @@ class BCConfig:
       (`data.ChunkSampler`); 0 labels each step with its own command. 3 lifted the same three tasks
       from 29% / 27% to 49% / 39% (train / eval phrasings, two and three seeds): without it the policy
       stopped millimetres from the block and never closed.
+    layout_mix: the probability that each handle a sampled step's task does not act on is shown where
+      that handle sits in another training scene (`mix_layout`); 0 leaves the layout as recorded. In
+      CALVIN each desk has one fixed layout, so every handle's position names the scene, and a policy
+      may find a handle by the others (seen on the CPU: asked for the lightbulb in D, whose switch sits
+      where A's does, the policy went left to where B's and C's switch is, 0 of 8, against 5 of 8 in A).
     """
 
     batch: int = 256
@@ -71,14 +79,53 @@ class BCConfig:
     warmup: int = 500
     clip_norm: float | None = None
     gripper_lookahead: int = 3
+    layout_mix: float = dataclasses.field(default=0.0, metadata={"new_field": True})
 
     def __post_init__(self):
         if self.schedule not in ("cosine", "constant"):
             raise ValueError(f"schedule must be 'cosine' or 'constant', got {self.schedule!r}")
+        if not 0.0 <= self.layout_mix <= 1.0:
+            raise ValueError(f"layout_mix must be a probability in [0, 1], got {self.layout_mix}")
 
 
 # Checkpoints saved before the schedule and clipping existed were trained with neither.
 _OLD_OPTIMIZER = {"schedule": "constant", "clip_norm": None}
+
+# A task acts on (or next to) the layout handle named by a word of its name, in the layout's order
+# (`layouts.HANDLE_MOUNTS`: drawer, slider, button, switch); table tasks use none.
+_HANDLE_WORDS = ("drawer", "slider", "led", "lightbulb")
+
+
+def handles_used() -> np.ndarray:
+    """[NUM_TASKS, 4] bool: the layout handles each task acts on (the drawer for push_into_drawer and
+    the drawer lifts, the slider for the shelf lifts and places, the button for the LED, the switch
+    for the lightbulb)."""
+    return np.array([[w in name.split("_") for w in _HANDLE_WORDS] for name in symbolic.TASK_NAMES])
+
+
+@functools.cache
+def _all_handle_mounts() -> np.ndarray:
+    return np.stack([layouts.handle_mounts(s) for s in layouts.SCENES])
+
+
+def mix_layout(
+    layout: np.ndarray, scene: np.ndarray, task: np.ndarray, p: float, sources, rng: np.random.Generator
+) -> np.ndarray:
+    """Layout augmentation for BC: layout [B, H, 12], scene and task ids [B] -> [B, H, 12].
+
+    Each handle that sample's task does not use (`handles_used`) is, with probability `p`, moved to
+    where the same handle sits in a scene drawn uniformly from `sources` (scene ids, the training
+    scenes), at the same joint position: its mount's offset between the two scenes is added to every
+    frame of the window. The used handles and everything else stay as recorded, so the action still
+    fits what the task needs; the other handles stop naming the scene."""
+    mounts = _all_handle_mounts()  # [S, 4, 3]
+    b, n = layout.shape[0], len(layouts.HANDLE_MOUNTS)
+    sources = np.asarray(sources, np.int64)
+    other = sources[rng.integers(len(sources), size=(b, n))]  # [B, 4]
+    move = (rng.random((b, n)) < p) & ~handles_used()[task]
+    delta = mounts[other, np.arange(n)] - mounts[scene]  # [B, 4, 3]
+    delta = np.where(move[..., None], delta, 0.0).reshape(b, 1, 3 * n)
+    return (layout + delta).astype(layout.dtype)
 
 
 def make_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
@@ -156,6 +203,7 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
         ds, "train", cfg.model.history, batch_size=cfg.batch, episodes=subset,
         gripper_lookahead=cfg.gripper_lookahead,
     )  # fmt: skip
+    sources = np.unique(ds.scene_ids[sampler.episodes])  # the training scenes, for `mix_layout`
     step_fn = make_train_step(cfg, tx, table)
     # committed, as the step returns them: else the step compiles twice (`parallel.replicate`)
     params, opt_state = parallel.replicate((state.params, state.opt_state), None)
@@ -165,7 +213,13 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     for step in range(start, cfg.steps):
         sampler.reseed(cfg.seed, step)
-        params, opt_state, metrics = step_fn(params, opt_state, sampler.sample())
+        batch = sampler.sample()
+        if cfg.layout_mix:
+            scene = ds.scene_ids[batch["episode"]].astype(np.int64)
+            rng = np.random.default_rng([cfg.seed, step, 1])  # per step: a resumed run draws the same
+            layout = mix_layout(batch["layout"], scene, batch["task"], cfg.layout_mix, sources, rng)
+            batch = {**batch, "layout": layout}
+        params, opt_state, metrics = step_fn(params, opt_state, batch)
         done = step + 1
         if progress and (step % 20 == 0 or done == cfg.steps):
             rate = (done - start) / (time.perf_counter() - t0)

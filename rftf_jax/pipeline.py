@@ -118,8 +118,8 @@ def _tiny() -> Preset:
 def _paper() -> Preset:
     # The model and CALVIN's evaluation (1000 chains x 3 seeds, 360 steps a subtask) at full size, the
     # data and the number of optimiser steps far below the paper's (which trained for days on 4 A40s).
-    # Through value-check it took three device calls (~1,280 s) on an H200 (docs/results.md); the
-    # whole run does not fit one session's 30 minutes of device time yet.
+    # Session 28 ran 23 of its 24 steps (as `paper-handles`) in 1,066 s on one H200, three device
+    # calls back to back (docs/results.md).
     m = models.ModelConfig()
     return Preset(
         # 2048 setups gave 1,877 episodes, 67% successful, ~37 per task (H100, 2026-12-16): too few
@@ -171,7 +171,8 @@ def _paper_handles() -> Preset:
     # (bench/bc_check.py, ABC -> D, open_drawer, move_slider_left, turn_on_led, 16 episodes a cell,
     # session 27) it lifted success in D with evaluation phrasings from 0.21 to 0.92 (BC seed 0) and
     # from 0.38 to 0.73 (seed 1), and all eight fixture tasks from 0.36 to 0.55 (seed 0; the
-    # lightbulb 0 either way); not yet run at paper size.
+    # lightbulb 0 either way). At paper size (H200, session 28): 21.3% in D against 15.0%, 26.5% in ABC
+    # against 35.7%; docs/results.md.
     p = _paper()
     m = dataclasses.replace(p.bc.model, handle_tokens=True)
     return dataclasses.replace(
@@ -179,11 +180,23 @@ def _paper_handles() -> Preset:
     )
 
 
+def _paper_mix() -> Preset:
+    # `paper-handles` with BC's layout augmentation (`BCConfig.layout_mix` 0.5): the handles a task does
+    # not use are shown where another training scene has them half the time, so they stop naming the
+    # scene. On the 2-core CPU (bench/bc_check.py, ABC -> D, the eight fixture tasks, 8 episodes a
+    # cell, BC seed 0, session 28) it lifted success in D from 0.55 to 0.67 with evaluation phrasings
+    # (turning the lightbulb off 0 -> 3 of 8, where without it the policy went to B's and C's
+    # switch); not yet run at paper size, and the block tasks were not checked.
+    p = _paper_handles()
+    return dataclasses.replace(p, bc=dataclasses.replace(p.bc, layout_mix=0.5))
+
+
 PRESETS: dict[str, Callable[[], Preset]] = {
     "tiny": _tiny,
     "paper": _paper,
     "paper-rel": _paper_rel,
     "paper-handles": _paper_handles,
+    "paper-mix": _paper_mix,
 }
 
 
@@ -215,7 +228,13 @@ def _device() -> str:
 
 def _jsonable(x: Any) -> Any:
     if dataclasses.is_dataclass(x):
-        return _jsonable(dataclasses.asdict(x))
+        # a field added after runs were stamped counts only away from its default (metadata
+        # "new_field"), so the stamps of those runs stay valid
+        fields = dataclasses.fields(x)
+        return _jsonable({
+            f.name: getattr(x, f.name) for f in fields
+            if not (f.metadata.get("new_field") and getattr(x, f.name) == f.default)
+        })  # fmt: skip
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):

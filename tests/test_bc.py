@@ -10,10 +10,11 @@ import optax
 import pytest
 
 from rftf_jax import bc, checkpoint, data, models
-from rftf_jax.tasks import instructions
+from rftf_jax.envs import layouts
+from rftf_jax.tasks import instructions, symbolic
 
 
-def synthetic(path, episodes=12, seed=0):
+def synthetic(path, episodes=12, seed=0, scenes="B"):
     """The demonstrated arm action is a fixed function of the observation (x-velocity = -tcp x)."""
     rng = np.random.default_rng(seed)
     ids, counts = instructions.phrasing_index("train")
@@ -29,7 +30,7 @@ def synthetic(path, episodes=12, seed=0):
                 scene_obs=rng.normal(0, 0.1, (n + 1, 24)).astype(np.float32),
                 layout=rng.normal(0, 0.1, (n + 1, 12)).astype(np.float32),
                 actions=actions,
-                scene="B",
+                scene=scenes[i % len(scenes)],
                 task=i % 3,
                 phrasing=int(ids[i % 3, 0]),
                 success=True,
@@ -64,6 +65,35 @@ def test_a_few_steps_lower_the_loss(dataset, tmp_path):
     assert float(last["nll"]) < float(first["nll"]) - 1.0, (first, last)
 
 
+def test_layout_mix_moves_only_the_handles_a_task_does_not_use():
+    """A lightbulb step keeps its switch where it was recorded; its drawer, slider and button move by
+    their mounts' offset to a source scene's; p = 0 changes nothing; the draw follows the generator."""
+    rng = np.random.default_rng(0)
+    b = 64
+    lay = rng.normal(0, 0.1, (b, 2, 12)).astype(np.float32)
+    scene = rng.integers(0, 3, b)
+    task = np.full(b, symbolic.TASK_IDS["turn_on_lightbulb"])
+    mounts = np.stack([layouts.handle_mounts(s) for s in layouts.SCENES])  # [4, 4, 3]
+    out = bc.mix_layout(lay, scene, task, 1.0, [0, 1, 2], np.random.default_rng(1))
+    assert out.shape == lay.shape and out.dtype == lay.dtype
+    delta = (out - lay).reshape(b, 2, 4, 3)
+    np.testing.assert_allclose(delta[:, 0], delta[:, 1], atol=1e-6)  # the whole window moves
+    np.testing.assert_allclose(delta[:, :, 3], 0.0, atol=1e-6)  # the switch: the task's handle
+    for i in range(b):
+        for h in range(3):
+            options = mounts[:3, h] - mounts[scene[i], h]  # to A, B or C, never D
+            assert np.min(np.abs(options - delta[i, 0, h]).max(-1)) < 1e-6, (i, h)
+    assert np.abs(delta[:, 0, 2]).max() > 0.1  # the button's x differs between A, B and C
+    np.testing.assert_array_equal(bc.mix_layout(lay, scene, task, 0.0, [0, 1, 2], rng), lay)
+    again = bc.mix_layout(lay, scene, task, 1.0, [0, 1, 2], np.random.default_rng(1))
+    np.testing.assert_array_equal(again, out)
+    table = symbolic.TASK_IDS["rotate_red_block_left"]  # uses no handle: all four may move
+    assert not bc.handles_used()[table].any()
+    assert bc.handles_used()[symbolic.TASK_IDS["lift_red_block_drawer"]].tolist() == [1, 0, 0, 0]
+    with pytest.raises(ValueError, match="layout_mix"):
+        bc.BCConfig(layout_mix=1.5)
+
+
 def test_resume_continues_step_count_and_optimizer(dataset, tmp_path):
     # a constant learning rate (the default), so that a run of 30 steps asked for 30 more is the
     # run of 60
@@ -76,6 +106,16 @@ def test_resume_continues_step_count_and_optimizer(dataset, tmp_path):
     assert straight["metrics"]["nll"] == pytest.approx(resumed["metrics"]["nll"], rel=1e-5)
     with pytest.raises(ValueError, match="lr"):
         bc.train_bc(dataclasses.replace(cfg, lr=1e-4), dataset, tmp_path / "b", progress=False)
+    # the layout augmentation (its source scenes: the dataset's two) changes the batches, so the
+    # run, and resumes the same way
+    two = synthetic(tmp_path / "two", scenes="AC")
+    plain = bc.train_bc(cfg, two, tmp_path / "c", progress=False)
+    mixed = dataclasses.replace(cfg, layout_mix=1.0)
+    m_straight = bc.train_bc(mixed, two, tmp_path / "d", progress=False)
+    bc.train_bc(dataclasses.replace(mixed, steps=30), two, tmp_path / "e", progress=False)
+    m_resumed = bc.train_bc(mixed, two, tmp_path / "e", progress=False)
+    assert m_straight["metrics"]["nll"] == pytest.approx(m_resumed["metrics"]["nll"], rel=1e-5)
+    assert m_straight["metrics"]["nll"] != pytest.approx(plain["metrics"]["nll"], rel=1e-4)
 
 
 def test_an_interrupted_cosine_run_resumes_exactly(dataset, tmp_path):

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from rftf_jax.envs import SCENES, layout, make_env, scripted
+from rftf_jax.envs import SCENES, layout, layouts, make_env, scripted
 from rftf_jax.envs.playtable import BUTTON_MIDDLE
 from rftf_jax.tasks import symbolic, symbolic_state
 
@@ -114,6 +114,24 @@ def test_batched_layout_matches_native(env, start):
         for name in ("base__button", "base__switch", "base__slide", "base__drawer"):
             jid = m.joint(name).id
             np.testing.assert_allclose(start.data.xanchor[sid, jid], d.xanchor[jid], atol=1e-5)
+
+
+def test_a_handle_in_another_scene_is_offset_by_its_mount(env):
+    """`layouts.handle_mounts`, which BC's layout augmentation moves handles by: at the same (non-zero)
+    joint positions, the four layout handles of two scenes differ by their mounts' difference."""
+    from rftf_jax.envs.playtable import FIXTURE_JOINTS, HANDLE_GEOMS
+
+    handles, mounts = [], []
+    for scene in SCENES:
+        m = env.mj_model_for(scene)
+        d = mujoco.MjData(m)
+        for name, q in zip(FIXTURE_JOINTS, (0.12, 0.1, 0.01, 0.07), strict=True):
+            d.qpos[m.jnt_qposadr[m.joint(name).id]] = q
+        mujoco.mj_forward(m, d)
+        handles.append(np.stack([d.geom_xpos[m.geom(g).id] for g in HANDLE_GEOMS]))
+        mounts.append(layouts.handle_mounts(scene))
+    for s in range(1, len(SCENES)):
+        np.testing.assert_allclose(handles[s] - handles[0], mounts[s] - mounts[0], atol=1e-6)
 
 
 def test_block_geometry_and_inertia_follow_each_scene_s_sizes(env):

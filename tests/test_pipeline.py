@@ -98,6 +98,21 @@ def test_a_worker_that_stops_is_reported_and_a_stale_stamp_is_not_taken(tmp_path
         r.collect()
 
 
+def test_a_field_added_later_keeps_old_stamps_valid_at_its_default():
+    """`BCConfig.layout_mix` came after runs were stamped: at its default the bc step's hash is the
+    one it had without the field; set, the config (so the hash) differs."""
+    from rftf_jax import bc
+
+    cfg = pipeline.get_preset("tiny").bc
+    old = {k: v for k, v in pipeline._jsonable(dataclasses.asdict(cfg)).items() if k != "layout_mix"}
+    assert pipeline._jsonable(cfg) == old
+    assert pipeline._digest(cfg) == pipeline._digest(old)
+    mixed = dataclasses.replace(cfg, layout_mix=0.5)
+    assert pipeline._jsonable(mixed)["layout_mix"] == 0.5
+    assert pipeline._digest(mixed) != pipeline._digest(cfg)
+    assert isinstance(cfg, bc.BCConfig)
+
+
 def test_step_owners():
     names = pipeline.step_names(pipeline.get_preset("tiny"))
     assert {pipeline.step_owner(n, 1) for n in names} == {0}
@@ -133,6 +148,10 @@ def test_presets():
     # paper-handles: the paper preset but for a token per fixture handle (policy and value alike)
     hnd = pipeline.get_preset("paper-handles")
     assert hnd.bc.model == hnd.value.model == dataclasses.replace(paper.bc.model, handle_tokens=True)
+    # paper-mix: paper-handles with BC's layout augmentation (BC only)
+    mix = pipeline.get_preset("paper-mix")
+    assert mix.bc.layout_mix == 0.5 and dataclasses.replace(mix.bc, layout_mix=0.0) == hnd.bc
+    assert dataclasses.replace(mix, bc=hnd.bc) == hnd
     assert dataclasses.replace(hnd, bc=paper.bc, value=paper.value) == paper
 
 

@@ -30,6 +30,9 @@ MOUNTS = (
     "led_mount",
     "lightbulb_mount",
 )
+# The mount that carries each handle of the observation's layout (`PlaytableEnv`'s `layout`: drawer
+# handle, slider handle, button, switch handle).
+HANDLE_MOUNTS = ("drawer_mount", "slider_mount", "button_mount", "switch_mount")
 BLOCKS = ("red", "blue", "pink")
 # Half extents (x = length, y = depth, z = height) of the block sizes, world metres (0.8 x CALVIN's).
 _LENGTH = {"small": 0.05, "middle": 0.07, "big": 0.10}
@@ -129,3 +132,11 @@ def parse_scenes(scenes: str) -> str:
     if not scenes or any(s not in SCENES for s in scenes) or len(set(scenes)) != len(scenes):
         raise ValueError(f"scenes must be a non-empty subset of {SCENES!r} without repeats, got {scenes!r}")
     return "".join(s for s in SCENES if s in scenes)
+
+
+def handle_mounts(scene: str) -> np.ndarray:
+    """[4, 3] world positions of the mounts under the layout's four handles (`HANDLE_MOUNTS` order) in
+    one scene. The desks differ only by where these mounts sit, so a handle's position in another
+    scene, at the same joint position, is its position here plus the difference of the two mounts."""
+    mounts = layout(scene).mounts
+    return np.stack([mounts[MOUNTS.index(m)] for m in HANDLE_MOUNTS])

@@ -185,8 +185,8 @@ def _paper_mix() -> Preset:
     # not use are shown where another training scene has them half the time, so they stop naming the
     # scene. On the 2-core CPU (bench/bc_check.py, ABC -> D, the eight fixture tasks, 8 episodes a
     # cell, session 28) it lifted success in D with evaluation phrasings from 0.55 / 0.53 to 0.67 /
-    # 0.67 (BC seeds 0 / 1), the lightbulb from 0 to 17 of 64 (without it the policy went to B's and
-    # C's switch); not yet run at paper size, and the block tasks were not checked.
+    # 0.67 (BC seeds 0 / 1), the lightbulb from 0 to 22 of 64 episodes (without it the policy went
+    # to B's and C's switch); not yet run at paper size, and the block tasks were not checked.
     p = _paper_handles()
     return dataclasses.replace(p, bc=dataclasses.replace(p.bc, layout_mix=0.5))
 

@@ -186,7 +186,8 @@ def _paper_mix() -> Preset:
     # scene. On the 2-core CPU (bench/bc_check.py, ABC -> D, the eight fixture tasks, 8 episodes a
     # cell, session 28) it lifted success in D with evaluation phrasings from 0.55 / 0.53 to 0.67 /
     # 0.67 (BC seeds 0 / 1), the lightbulb from 0 to 22 of 64 episodes (without it the policy went
-    # to B's and C's switch); not yet run at paper size, and the block tasks were not checked.
+    # to B's and C's switch); three block tasks held (0.40 against 0.42, one seed). Not yet run at
+    # paper size.
     p = _paper_handles()
     return dataclasses.replace(p, bc=dataclasses.replace(p.bc, layout_mix=0.5))
 

@@ -17,8 +17,9 @@ import sys
 
 import benchlib  # puts the repo root on sys.path
 
-# fixture name in a task's name -> (its handle's index in the layout, its joint's index in scene_obs)
-_FIXTURES = {"slider": (1, 0), "drawer": (0, 1), "led": (2, 2), "lightbulb": (3, 3)}
+# the scene_obs index of each layout handle's joint (layout: drawer, slider, button, switch; scene_obs:
+# slider, drawer, button, switch)
+_HANDLE_JOINT = (1, 0, 2, 3)
 
 
 def main(argv=None) -> int:
@@ -45,9 +46,12 @@ def main(argv=None) -> int:
 
     jaxcache.enable()
     colors = [c for c in COLORS if f"_{c}_" in args.task]
-    # the fixture a task moves: (its handle in the layout's order, its joint in scene_obs)
-    fixture = next((v for k, v in _FIXTURES.items() if k in args.task), None) if not colors else None
-    if args.task not in symbolic.TASK_IDS or not (colors or fixture):
+    if args.task not in symbolic.TASK_IDS:
+        p.error(f"{args.task!r} is not a task")
+    # the fixture a task moves, as BC's layout augmentation reads it: (its handle, its joint)
+    used = np.flatnonzero(bc.handles_used()[symbolic.TASK_IDS[args.task]])
+    fixture = (int(used[0]), _HANDLE_JOINT[used[0]]) if not colors and used.size else None
+    if not (colors or fixture):
         p.error(f"{args.task!r} is not a block or fixture task")
     try:
         params, mcfg = bc.load_policy(args.checkpoint)

@@ -96,11 +96,14 @@ _OLD_OPTIMIZER = {"schedule": "constant", "clip_norm": None}
 _HANDLE_WORDS = ("drawer", "slider", "led", "lightbulb")
 
 
+@functools.cache
 def handles_used() -> np.ndarray:
-    """[NUM_TASKS, 4] bool: the layout handles each task acts on (the drawer for push_into_drawer and
-    the drawer lifts, the slider for the shelf lifts and places, the button for the LED, the switch
-    for the lightbulb)."""
-    return np.array([[w in name.split("_") for w in _HANDLE_WORDS] for name in symbolic.TASK_NAMES])
+    """[NUM_TASKS, 4] bool, read-only: the layout handles each task acts on (the drawer for
+    push_into_drawer and the drawer lifts, the slider for the shelf lifts and places, the button for
+    the LED, the switch for the lightbulb). Cached: `mix_layout` reads it at every BC step."""
+    used = np.array([[w in name.split("_") for w in _HANDLE_WORDS] for name in symbolic.TASK_NAMES])
+    used.flags.writeable = False
+    return used
 
 
 @functools.cache

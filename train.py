@@ -59,9 +59,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--value", default=None, help="ppo: value-model checkpoint")
     parser.add_argument("--reward", default="dense", choices=("dense", "sparse"), help="ppo: reward")
     parser.add_argument(
+        "--lr", type=float, default=None, help="ppo: action-head learning rate (default: the preset's)"
+    )
+    parser.add_argument(
         "--preset",
         default="paper",
-        choices=("paper", "paper-rel", "paper-handles", "paper-mix", "tiny"),
+        choices=("paper", "paper-token", "paper-rel", "paper-handles", "tiny"),
         help="model and training sizes (rftf_jax/pipeline.py, PRESETS)",
     )
     parser.add_argument(
@@ -230,6 +233,8 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from rftf_jax import bc, finetune, pipeline, value_train
     from rftf_jax.envs import PlaytableEnv, make_env, parse_scenes
 
+    if args.lr is not None and not args.lr >= 0:
+        parser.error(f"--lr must be >= 0, got {args.lr}")
     if args.init is None or args.value is None:
         parser.error(
             "--stage ppo needs --init <BC checkpoint> and --value <value-model checkpoint> "
@@ -247,6 +252,8 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(
         pipeline.get_preset(args.preset, args.seed).ppo, dense=args.reward == "dense", tasks=tasks
     )
+    if args.lr is not None:  # lr 0 keeps the policy as it is: the same setups and keys, no learning
+        cfg = dataclasses.replace(cfg, lr=args.lr)
     iterations = max(1, -(-args.episodes // cfg.num_envs))
     out = args.out or f"runs/ppo/{args.env}-{args.reward}"
     env = make_env(scenes, impl=args.impl, batch=cfg.num_envs)

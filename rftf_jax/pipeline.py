@@ -115,11 +115,12 @@ def _tiny() -> Preset:
     )
 
 
-def _paper() -> Preset:
+def _paper_token() -> Preset:
     # The model and CALVIN's evaluation (1000 chains x 3 seeds, 360 steps a subtask) at full size, the
-    # data and the number of optimiser steps far below the paper's (which trained for days on 4 A40s).
-    # Session 28 ran 23 of its 24 steps (as `paper-handles`) in 1,066 s on one H200, three device
-    # calls back to back (docs/results.md).
+    # data and the number of optimiser steps far below the paper's (which trained for days on 4 A40s);
+    # one token for the four fixture handles, no layout augmentation. The `paper` preset until session
+    # 29 (15.0% single-task success in D, 35.7% in ABC, session 24's run before the joint angles);
+    # `paper` below is this with a token per handle and BC's layout mix.
     m = models.ModelConfig()
     return Preset(
         # 2048 setups gave 1,877 episodes, 67% successful, ~37 per task (H100, 2026-12-16): too few
@@ -157,7 +158,7 @@ def _paper_rel() -> Preset:
     # a cell, session 25) it won with one BC seed (0.60 against 0.12) and lost with another (0.27
     # against 0.48). At paper size (H100, session 26) it did worse in D: 9.4% single-task success
     # against the paper base's 15.0%, 34.1% in ABC against 35.7%; docs/results.md.
-    p = _paper()
+    p = _paper_token()
     m = dataclasses.replace(p.bc.model, absolute_xy=False)
     return dataclasses.replace(
         p, bc=dataclasses.replace(p.bc, model=m), value=dataclasses.replace(p.value, model=m)
@@ -173,21 +174,21 @@ def _paper_handles() -> Preset:
     # from 0.38 to 0.73 (seed 1), and all eight fixture tasks from 0.36 to 0.55 (seed 0; the
     # lightbulb 0 either way). At paper size (H200, session 28): 21.3% in D against 15.0%, 26.5% in ABC
     # against 35.7%; docs/results.md.
-    p = _paper()
+    p = _paper_token()
     m = dataclasses.replace(p.bc.model, handle_tokens=True)
     return dataclasses.replace(
         p, bc=dataclasses.replace(p.bc, model=m), value=dataclasses.replace(p.value, model=m)
     )
 
 
-def _paper_mix() -> Preset:
-    # `paper-handles` with BC's layout augmentation (`BCConfig.layout_mix` 0.5): the handles a task does
-    # not use are shown where another training scene has them half the time, so they stop naming the
-    # scene. On the 2-core CPU (bench/bc_check.py, ABC -> D, the eight fixture tasks, 8 episodes a
-    # cell, session 28) it lifted success in D with evaluation phrasings from 0.55 / 0.53 to 0.67 /
-    # 0.67 (BC seeds 0 / 1), the lightbulb from 0 to 22 of 64 episodes (without it the policy went
-    # to B's and C's switch); three block tasks held (0.40 against 0.42, one seed). Not yet run at
-    # paper size.
+def _paper() -> Preset:
+    # The default: `paper-handles` with BC's layout augmentation (`BCConfig.layout_mix` 0.5): the handles
+    # a task does not use are shown where another training scene has them half the time, so they stop
+    # naming the scene (`paper-mix` in session 28). On the 2-core CPU (bench/bc_check.py, ABC -> D, the
+    # eight fixture tasks, 8 episodes a cell, session 28) it lifted success in D with evaluation
+    # phrasings from 0.55 / 0.53 to 0.67 / 0.67 (BC seeds 0 / 1). At paper size (H100, session 29, all
+    # 24 steps in three device calls, results/paper/): 28.5% single-task success in D and 40.9% in ABC
+    # against 21.3% / 26.5% for `paper-handles` and 15.0% / 35.7% for `paper-token`; Avg. Len. 0.435.
     p = _paper_handles()
     return dataclasses.replace(p, bc=dataclasses.replace(p.bc, layout_mix=0.5))
 
@@ -195,9 +196,9 @@ def _paper_mix() -> Preset:
 PRESETS: dict[str, Callable[[], Preset]] = {
     "tiny": _tiny,
     "paper": _paper,
+    "paper-token": _paper_token,
     "paper-rel": _paper_rel,
     "paper-handles": _paper_handles,
-    "paper-mix": _paper_mix,
 }
 
 
@@ -965,6 +966,10 @@ def render_markdown(s: dict) -> str:
     lines += [
         "",
         "## Fine-tuning",
+        "",
+        "Success is the sampled policy's on each iteration's new setups, which every run draws alike from",
+        "its seed: iterations differ by their setups as much as by the policy (an unchanged policy rises",
+        "as much, docs/results.md, session 29); the single-task and chain evaluations compare policies.",
         "",
         "| run | episodes | wall (s) | success at first / last iteration | last KL |",
         "|---|---|---|---|---|",

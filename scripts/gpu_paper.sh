@@ -8,10 +8,11 @@
 # carry/ (scripts/paper_carry.sh).
 # Each call stops at BUDGET seconds (default 520) and the next resumes: finished steps are skipped,
 # bc / value / ppo resume from their last checkpoint, a step cut mid-way otherwise starts again.
-# Session 28 (H200, docs/results.md): three calls back to back on one warm machine ran 23 of the 24
-# steps of `paper-handles` (558 + 532 + 94 s; 1,066 s of steps): the whole run fits one session's
-# device time when a machine comes at the first try (a warm machine keeps runs/ and the XLA cache,
-# so the next call must follow within its 30 s of idle). Stale state in carry/ from another preset config
+# Session 29 (H100, docs/results.md): three calls back to back on one warm machine ran all 24 steps
+# of `paper` (then named `paper-mix`; 558 + 562 + 464 s, BUDGET 555 / 560 / 545); session 28's H200
+# ran 23 of `paper-handles` in 558 + 532 + 94 s. The whole run fits one session's device time when
+# a machine comes at the first try (a warm machine keeps runs/ and the XLA cache, so the next call
+# must follow within its 30 s of idle). Stale state in carry/ from another preset config
 # makes the first changed step stop with an error: delete carry/ when the preset changes.
 # A part restores what the previous one packed (carry/paper_state.tar*, put there from its $OUT) and
 # packs the stamps, summaries, metrics and the latest checkpoints into $OUT again, in parts below the

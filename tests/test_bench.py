@@ -333,3 +333,38 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     assert rows[-1]["last"]["iteration"] == 2
     with pytest.raises(SystemExit):
         ppo_sweep.main([*argv, "--runs", "dense"])
+
+
+def test_policy_shift_is_zero_against_itself_and_sees_another_run(tmp_path, capsys):
+    """bench/policy_shift.py: a checkpoint scored against itself shifts by exactly nothing; a policy
+    trained further differs in its outputs and (BC trains every group) in the groups fine-tuning
+    freezes; a policy of another model size is refused."""
+    import dataclasses
+
+    import policy_shift
+    from test_bc import synthetic
+
+    from rftf_jax import bc, models
+
+    tiny = models.ModelConfig.tiny()
+    d = synthetic(tmp_path / "d")
+    for name, steps, model in (("a", 2, tiny), ("b", 4, tiny), ("w", 2, dataclasses.replace(tiny, width=16))):
+        cfg = bc.BCConfig(batch=8, steps=steps, save_every=steps, model=model)
+        bc.train_bc(cfg, d, tmp_path / name, progress=False)
+    out = tmp_path / "shift.json"
+    argv = ["--base", str(tmp_path / "a"), "--data", str(d), "--frames", "16", "--out", str(out)]
+    assert policy_shift.main([*argv, "--tuned", str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    rows = json.loads(out.read_text())["tuned"]
+    same, other = rows[str(tmp_path / "a")], rows[str(tmp_path / "b")]
+    assert same["mean_abs_dmean"] == same["mean_abs_dgripper_prob"] == same["frozen_max_abs_change"] == 0.0
+    assert same["demo_logp_tuned"] == same["demo_logp_base"]
+    assert same["mean_log_std_tuned"] == same["mean_log_std_base"]
+    assert other["mean_abs_dmean"] > 0 and other["frozen_max_abs_change"] > 0
+    assert all(v > 0 for v in jax_leaves(other["action_param_rel_change"]))
+    with pytest.raises(SystemExit) as exit_info:
+        policy_shift.main([*argv, "--tuned", str(tmp_path / "w")])
+    assert exit_info.value.code == 2 and "another model config" in capsys.readouterr().err
+
+
+def jax_leaves(tree) -> list:
+    return [x for v in tree.values() for x in (jax_leaves(v) if isinstance(v, dict) else [v])]

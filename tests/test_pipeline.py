@@ -140,19 +140,21 @@ def test_presets():
     assert paper.demo_exec_noise == pipeline.DEMO_EXEC_NOISE > 0 and paper.demo_expert.action_noise == 0
     for p in (tiny, paper):
         assert (p.ppo.num_envs * p.ppo.horizon) % p.ppo.minibatches == 0
-    # paper-rel: the paper preset but for the models' absolute x, y (policy and value alike)
+    # paper-token: one token for all fixture handles, no layout mix; paper-rel: that without the
+    # models' absolute x, y (policy and value alike)
+    tok = pipeline.get_preset("paper-token")
+    assert not tok.bc.model.handle_tokens and tok.bc.layout_mix == 0.0
     rel = pipeline.get_preset("paper-rel", seed=3)
-    no_xy = dataclasses.replace(paper.bc.model, absolute_xy=False)
+    no_xy = dataclasses.replace(tok.bc.model, absolute_xy=False)
     assert rel.bc.model == rel.value.model == no_xy
-    assert rel.bc.seed == 3 and dataclasses.replace(rel, bc=paper.bc, value=paper.value) == paper
-    # paper-handles: the paper preset but for a token per fixture handle (policy and value alike)
+    assert rel.bc.seed == 3 and dataclasses.replace(rel, bc=tok.bc, value=tok.value) == tok
+    # paper-handles: paper-token but for a token per fixture handle (policy and value alike)
     hnd = pipeline.get_preset("paper-handles")
-    assert hnd.bc.model == hnd.value.model == dataclasses.replace(paper.bc.model, handle_tokens=True)
-    # paper-mix: paper-handles with BC's layout augmentation (BC only)
-    mix = pipeline.get_preset("paper-mix")
-    assert mix.bc.layout_mix == 0.5 and dataclasses.replace(mix.bc, layout_mix=0.0) == hnd.bc
-    assert dataclasses.replace(mix, bc=hnd.bc) == hnd
-    assert dataclasses.replace(hnd, bc=paper.bc, value=paper.value) == paper
+    assert hnd.bc.model == hnd.value.model == dataclasses.replace(tok.bc.model, handle_tokens=True)
+    assert dataclasses.replace(hnd, bc=tok.bc, value=tok.value) == tok
+    # paper: paper-handles with BC's layout augmentation (BC only)
+    assert paper.bc.layout_mix == 0.5 and dataclasses.replace(paper.bc, layout_mix=0.0) == hnd.bc
+    assert dataclasses.replace(paper, bc=hnd.bc) == hnd
 
 
 def test_train_py_offers_every_preset():

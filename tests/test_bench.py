@@ -341,6 +341,7 @@ def test_policy_shift_is_zero_against_itself_and_sees_another_run(tmp_path, caps
     freezes; a policy of another model size is refused."""
     import dataclasses
 
+    import jax
     import policy_shift
     from test_bc import synthetic
 
@@ -360,11 +361,7 @@ def test_policy_shift_is_zero_against_itself_and_sees_another_run(tmp_path, caps
     assert same["demo_logp_tuned"] == same["demo_logp_base"]
     assert same["mean_log_std_tuned"] == same["mean_log_std_base"]
     assert other["mean_abs_dmean"] > 0 and other["frozen_max_abs_change"] > 0
-    assert all(v > 0 for v in jax_leaves(other["action_param_rel_change"]))
+    assert all(v > 0 for v in jax.tree.leaves(other["action_param_rel_change"]))
     with pytest.raises(SystemExit) as exit_info:
         policy_shift.main([*argv, "--tuned", str(tmp_path / "w")])
     assert exit_info.value.code == 2 and "another model config" in capsys.readouterr().err
-
-
-def jax_leaves(tree) -> list:
-    return [x for v in tree.values() for x in (jax_leaves(v) if isinstance(v, dict) else [v])]

@@ -17,7 +17,9 @@ the pipeline's tasks-* steps (seed + 17, + 18), padded as there so the compiled 
 Writes `<out-dir>/sweep.jsonl`, one row per evaluation point as it ends (so a run cut short keeps
 what finished): run, reward, lr, episodes, the last iteration's metrics, and per evaluation mode the
 mean over tasks, per-task rates and each episode's success. `--deadline S` stops before a step that
-would start after S seconds from process start.
+would start after S seconds from process start. Run again with the same --out-dir, it continues: the
+evaluation points already in sweep.jsonl are skipped (fine-tuning resumes from each run's last
+checkpoint), so a sweep may span several GPU calls on one warm machine, or grow by new --runs.
 """
 
 from __future__ import annotations
@@ -98,7 +100,18 @@ def main(argv=None) -> int:
         "meta": benchlib.meta(),
         "settings": vars(args) | {"impl": env.impl, "ppo": dataclasses.asdict(base_cfg)},
     }
-    (out / "settings.json").write_text(json.dumps(meta, indent=1, default=str))
+    # a sweep continued in the same directory must score the same setups as the rows already there
+    settings_file = out / "settings.json"
+    if log.exists() and settings_file.exists():
+        before = json.loads(settings_file.read_text())["settings"]
+        for k in ("env", "seed", "eval_every", "eval_episodes", "greedy", "smoke"):
+            if before.get(k) != meta["settings"][k]:
+                p.error(f"{log} was written with --{k.replace('_', '-')} {before.get(k)!r}; "
+                        f"continue it with the same or use another --out-dir")  # fmt: skip
+    settings_file.write_text(json.dumps(meta, indent=1, default=str))
+    logged = set()
+    if log.exists():
+        logged = {(r["run"], r["episodes"]) for r in map(json.loads, log.read_text().splitlines())}
 
     def late() -> bool:
         return args.deadline is not None and time.perf_counter() - T_START > args.deadline
@@ -122,7 +135,8 @@ def main(argv=None) -> int:
             flush=True,
         )
 
-    write({"run": "base", "reward": None, "lr": 0.0, "episodes": 0, "eval": score(policy)})
+    if ("base", 0) not in logged:
+        write({"run": "base", "reward": None, "lr": 0.0, "episodes": 0, "eval": score(policy)})
     for reward, lr in args.runs:
         name = f"{reward}-lr{lr:g}"
         cfg = dataclasses.replace(base_cfg, dense=reward == "dense", lr=lr)
@@ -130,6 +144,8 @@ def main(argv=None) -> int:
         done = 0
         while done < iterations and not late():
             done = min(iterations, done + iters_per_eval)
+            if (name, done * cfg.num_envs) in logged:
+                continue
             t0 = time.perf_counter()
             rows = finetune.train_ppo(
                 env, cfg, mcfg, ids, policy, value, ckpt, done, seed=args.seed, progress=True

@@ -1,25 +1,52 @@
 #!/usr/bin/env bash
-# bench/ppo_sweep.py on the GPU machine ($OUT set), from the paper run's base policy and value model:
-#   RUNS="dense:3e-4 sparse:3e-4 dense:1e-4" KEEP="dense-lr0.0003 sparse-lr0.0003" bash scripts/gpu_ppo_sweep.sh
-# reads results/paper/{bc,value} (left by scripts/gpu_paper.sh on a warm machine, else restored from
-# carry/paper_state.tar.part*, as scripts/paper_carry.sh builds it). Results land in $OUT as they end
-# (sweep.jsonl, the runs' metrics); KEEP names runs whose last checkpoint comes back too.
+# bench/ppo_sweep.py on the GPU machine ($OUT set), from the paper preset's base policy and value model:
+#   RUNS="dense:1e-3 sparse:1e-3 dense:3e-4" KEEP="dense-lr0.001" bash scripts/gpu_ppo_sweep.sh
+# reads $R/{bc,value} (R defaults to results/paper; restored from carry/paper_state.tar.part*, as
+# scripts/paper_carry.sh builds it, when missing). BUILD=1 with R under runs/ (kept by a warm machine)
+# first trains them there: the paper preset's demonstrations, BC, value model and its check, without
+# the BC budget runs (~400 s on an H100 in session 29's stamps); a step already stamped is skipped.
+# The sweep continues what runs/sweep holds (bench/ppo_sweep.py skips logged rows), so the same command
+# may run in several calls on one warm machine, each cut at BUDGET seconds. Results land in $OUT
+# (sweep.jsonl, the runs' metrics); KEEP names runs whose last checkpoint comes back too, BRING=1 the
+# base policy and value model (carry them back as carry/ckpt_*.tar, carry/stamps.tar).
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
-R=results/paper
+R=${R:-results/paper}
+t0=$(date +%s)
+budget=${BUDGET:-560}
 if [ ! -d $R/bc ] && ls carry/paper_state.tar.part* >/dev/null 2>&1; then
   cat carry/paper_state.tar.part* | tar xf - && echo "restored $R from carry"
 fi
+if [ ! -d $R/bc ] && ls carry/ckpt_bc.tar >/dev/null 2>&1; then  # what BRING=1 returned earlier
+  for f in carry/ckpt_*.tar carry/stamps.tar; do tar xf "$f"; done && echo "restored $R from carry/ckpt_*"
+fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-budget=${BUDGET:-560}
-timeout "$budget" python bench/ppo_sweep.py --bc $R/bc --value $R/value --env "${ENV_SCENES:-D}" \
-  --runs ${RUNS:-dense:3e-4} --episodes "${EPISODES:-3000}" --eval-every "${EVERY:-1000}" \
-  --deadline $((budget - ${MARGIN:-50})) ${GREEDY:+--greedy} --out-dir runs/sweep 2>&1 \
-  | tr '\r' '\n' | grep -v '^$' >"$OUT/sweep.log"
-echo "exit ${PIPESTATUS[0]}"; grep -E "episodes:|done in|Error|error" "$OUT/sweep.log" | tail -n 30
+if [ -n "${BUILD:-}" ]; then
+  timeout "$budget" python -c "import dataclasses, sys; from rftf_jax import pipeline
+p = dataclasses.replace(pipeline.get_preset('paper'), bc_budgets=())
+pipeline.run('paper', out=sys.argv[1], preset=p, until='value-check')" "$R" 2>&1 \
+    | tr '\r' '\n' | grep -v '^$' >>"$OUT/build.log"
+  echo "build exit ${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s"; grep -E "done|skip|Error" "$OUT/build.log" | tail -n 12
+fi
+left=$(( budget - ($(date +%s) - t0) ))
+# the first evaluation compiles for ~150 s (H100): not worth starting when the call ends before
+if [ -d $R/value ] && [ "$left" -gt "${MIN_LEFT:-200}" ]; then
+  timeout "$left" python bench/ppo_sweep.py --bc $R/bc --value $R/value --env "${ENV_SCENES:-D}" \
+    --runs ${RUNS:-dense:1e-3} --episodes "${EPISODES:-2000}" --eval-every "${EVERY:-1000}" \
+    --deadline $((left - ${MARGIN:-60})) ${GREEDY:+--greedy} --out-dir runs/sweep 2>&1 \
+    | tr '\r' '\n' | grep -v '^$' >>"$OUT/sweep.log"
+  echo "sweep exit ${PIPESTATUS[0]}"; grep -E "episodes:|done in|Error|error" "$OUT/sweep.log" | tail -n 30
+fi
 cp runs/sweep/sweep.jsonl runs/sweep/settings.json runs/sweep/*.metrics.jsonl "$OUT/" 2>/dev/null
 for k in ${KEEP:-}; do
   last=$(ls -d runs/sweep/"$k"/[0-9]* 2>/dev/null | sort -V | tail -n 1)
   [ -n "$last" ] && tar cf "$OUT/ckpt_$k.tar" "$last" "runs/sweep/$k/config.json"
 done
+if [ -n "${BRING:-}" ]; then
+  for k in bc value; do
+    last=$(ls -d $R/$k/[0-9]* 2>/dev/null | sort -V | tail -n 1)
+    [ -n "$last" ] && tar cf "$OUT/ckpt_$k.tar" "$last" "$R/$k/config.json"
+  done
+  tar cf "$OUT/stamps.tar" $R/stages $R/*.json 2>/dev/null
+fi
 ls -la "$OUT"

@@ -303,8 +303,8 @@ def test_small_checks_refuse_bad_input_before_any_work(script, argv, message, ca
 
 def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     """bench/ppo_sweep.py in its smoke sizes from tiny checkpoints: one row for the base policy, then one
-    per evaluation point of each run, every row scoring the same episodes (so they pair), and a bad
-    run spec refused before any work."""
+    per evaluation point of each run, every row scoring the same episodes (so they pair), a bad run
+    spec refused before any work, and a second call in the same directory adding only what is new."""
     import ppo_sweep
     from test_bc import synthetic
     from test_value_train import synthetic_dataset
@@ -333,6 +333,13 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     assert rows[-1]["last"]["iteration"] == 2
     with pytest.raises(SystemExit):
         ppo_sweep.main([*argv, "--runs", "dense"])
+    # run again in the same directory: what is logged is skipped, a new run is added
+    assert ppo_sweep.main([*argv, "--runs", "dense:1e-3", "dense:3e-3"]) == 0
+    again = [json.loads(x) for x in (tmp_path / "s" / "sweep.jsonl").read_text().splitlines()]
+    assert again[:5] == rows
+    assert [(r["run"], r["episodes"]) for r in again[5:]] == [("dense-lr0.003", 2), ("dense-lr0.003", 4)]
+    with pytest.raises(SystemExit):  # other setups than the rows there
+        ppo_sweep.main([*argv[:-4], "--eval-episodes", "2", *argv[-2:], "--runs", "dense:1e-3"])
 
 
 def test_policy_shift_is_zero_against_itself_and_sees_another_run(tmp_path, capsys):

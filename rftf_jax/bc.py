@@ -181,12 +181,42 @@ def make_train_step(cfg: BCConfig, tx: optax.GradientTransformation, table: jax.
     return step
 
 
-def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
+def make_train_steps(cfg: BCConfig, tx: optax.GradientTransformation, table: jax.Array):
+    """(params, opt_state, batches) -> (params, opt_state, metrics), jitted: the steps of
+    `make_train_step` over batches stacked on a leading axis [K, ...], in order, in one `lax.scan`;
+    metrics are the last step's. One call per K steps: the paper-size step is a few ms of small
+    kernels on a GPU, where a dispatch and a host-to-device copy per step would cost as much."""
+
+    def loss_fn(params, batch):
+        return bc_loss(params, batch, cfg, table)
+
+    def body(carry, batch):
+        params, opt_state = carry
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), metrics
+
+    @functools.partial(jax.jit, donate_argnums=(0, 1))
+    def steps(params, opt_state, batches):
+        (params, opt_state), metrics = jax.lax.scan(body, (params, opt_state), batches)
+        return params, opt_state, jax.tree.map(lambda m: m[-1], metrics)
+
+    return steps
+
+
+def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True, chunk: int = 20) -> dict:
     """Trains (or resumes, from the latest checkpoint in `out_dir`) the base policy.
+
+    `chunk` steps run per device call (`make_train_steps`), aligned to multiples of it (a step that
+    cannot be, after a resume or before an end or a checkpoint off the grid, runs alone); the batches
+    and their order are those of one step at a time, so it changes the speed, not the run (up to
+    float rounding), and is not part of the checkpoint's config.
 
     Returns a summary (last metrics, steps, checkpoint path); metrics also go to
     `<out_dir>.metrics.jsonl` at every checkpoint.
     """
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1, got {chunk}")
     ds = data.Dataset.open(data_path)
     table = jnp.asarray(instructions.embedding_table())
     tx = make_optimizer(cfg)
@@ -208,13 +238,14 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
     )  # fmt: skip
     sources = np.unique(ds.scene_ids[sampler.episodes])  # the training scenes, for `mix_layout`
     step_fn = make_train_step(cfg, tx, table)
+    steps_fn = make_train_steps(cfg, tx, table) if chunk > 1 else None
     # committed, as the step returns them: else the step compiles twice (`parallel.replicate`)
     params, opt_state = parallel.replicate((state.params, state.opt_state), None)
     metrics = {}
     log = out_dir.parent / f"{out_dir.name}.metrics.jsonl"
     checkpoint.trim_log(log, "step", start)
-    t0 = time.perf_counter()
-    for step in range(start, cfg.steps):
+
+    def batch_at(step: int) -> dict:
         sampler.reseed(cfg.seed, step)
         batch = sampler.sample()
         if cfg.layout_mix:
@@ -222,9 +253,23 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True) -> dict:
             rng = np.random.default_rng([cfg.seed, step, 1])  # per step: a resumed run draws the same
             layout = mix_layout(batch["layout"], scene, batch["task"], cfg.layout_mix, sources, rng)
             batch = {**batch, "layout": layout}
-        params, opt_state, metrics = step_fn(params, opt_state, batch)
-        done = step + 1
-        if progress and (step % 20 == 0 or done == cfg.steps):
+        return batch
+
+    t0 = time.perf_counter()
+    done = start
+    while done < cfg.steps:
+        # a whole chunk when one fits before the end and the next checkpoint, else one step
+        next_save = (done // cfg.save_every + 1) * cfg.save_every
+        n = chunk if done % chunk == 0 and done + chunk <= min(cfg.steps, next_save) else 1
+        if n > 1:
+            batches = [batch_at(s) for s in range(done, done + n)]
+            stacked = {k: np.stack([b[k] for b in batches]) for k in batches[0]}
+            params, opt_state, metrics = steps_fn(params, opt_state, stacked)
+        else:
+            params, opt_state, metrics = step_fn(params, opt_state, batch_at(done))
+        printed_before = (done - 1) // 20 if done > start else -1
+        done += n
+        if progress and ((done - 1) // 20 != printed_before or done == cfg.steps):
             rate = (done - start) / (time.perf_counter() - t0)
             print(
                 f"\rstep {done}/{cfg.steps}  nll {float(metrics['nll']):.3f}  {rate:.1f} steps/s  "

@@ -8,7 +8,8 @@
 # The sweep continues what runs/sweep holds (bench/ppo_sweep.py skips logged rows), so the same command
 # may run in several calls on one warm machine, each cut at BUDGET seconds. Results land in $OUT
 # (sweep.jsonl, the runs' metrics); KEEP names runs whose last checkpoint comes back too, BRING=1 the
-# base policy and value model (carry them back as carry/ckpt_*.tar, carry/stamps.tar).
+# base policy and value model (carry them back as carry/ckpt_*.tar, carry/stamps.tar); BENCH_BC=1
+# times BC with one step per device call against 20 (bench/bc_chunk.py).
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 R=${R:-results/paper}
@@ -27,6 +28,10 @@ p = dataclasses.replace(pipeline.get_preset('paper'), bc_budgets=())
 pipeline.run('paper', out=sys.argv[1], preset=p, until='value-check')" "$R" 2>&1 \
     | tr '\r' '\n' | grep -v '^$' >>"$OUT/build.log"
   echo "build exit ${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s"; grep -E "done|skip|Error" "$OUT/build.log" | tail -n 12
+fi
+if [ -n "${BENCH_BC:-}" ] && [ -d $R/demos/ABC ]; then  # BC steps/s, one step a call against 20
+  timeout 200 python bench/bc_chunk.py --data $R/demos/ABC --chunks 1 20 --steps 1200 --warmup 200 \
+    --out "$OUT/bc_chunk.json" 2>&1 | tail -n 3
 fi
 left=$(( budget - ($(date +%s) - t0) ))
 # the first evaluation compiles for ~150 s (H100): not worth starting when the call ends before

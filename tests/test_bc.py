@@ -118,6 +118,29 @@ def test_resume_continues_step_count_and_optimizer(dataset, tmp_path):
     assert m_straight["metrics"]["nll"] != pytest.approx(plain["metrics"]["nll"], rel=1e-4)
 
 
+def test_steps_chunked_into_one_call_train_the_same_run(dataset, tmp_path):
+    """`chunk` changes how many steps one device call runs, not the run: 7 a call (chunks and single
+    steps mixed, as 7 divides neither the checkpoints' 20 nor the end's 40) ends where one a call
+    does."""
+    cfg = dataclasses.replace(CFG, steps=40, save_every=20)
+    one = bc.train_bc(cfg, dataset, tmp_path / "one", progress=False, chunk=1)
+    seven = bc.train_bc(cfg, dataset, tmp_path / "seven", progress=False, chunk=7)
+    assert checkpoint.latest_step(tmp_path / "seven") == 40
+    assert one["metrics"]["nll"] == pytest.approx(seven["metrics"]["nll"], rel=1e-4)
+    a, _ = bc.load_policy(tmp_path / "one")
+    b, _ = bc.load_policy(tmp_path / "seven")
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+    untrained = models.init_policy(jax.random.PRNGKey(CFG.seed), CFG.model)
+    moved = [
+        float(np.abs(x - y).max())
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(untrained), strict=True)
+    ]
+    assert max(moved) > 1e-3
+    with pytest.raises(ValueError, match="chunk"):
+        bc.train_bc(cfg, dataset, tmp_path / "zero", progress=False, chunk=0)
+
+
 def test_an_interrupted_cosine_run_resumes_exactly(dataset, tmp_path):
     """The schedule's position travels in the optimiser state: a run cut after its step-30
     checkpoint and started again ends where the uninterrupted one does."""

@@ -342,6 +342,23 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
         ppo_sweep.main([*argv[:-4], "--eval-episodes", "2", *argv[-2:], "--runs", "dense:1e-3"])
 
 
+def test_bc_chunk_times_each_chunk_size(tmp_path):
+    """bench/bc_chunk.py on a tiny dataset: a row per chunk size, the same run whatever the chunk;
+    bad sizes refused. (Its rates are GPU figures: at these sizes they are noise.)"""
+    import bc_chunk
+    from test_bc import synthetic
+
+    d = synthetic(tmp_path / "d")
+    out = tmp_path / "c.json"
+    argv = ["--data", str(d), "--preset", "tiny", "--steps", "6", "--warmup", "2", "--out", str(out)]
+    assert bc_chunk.main([*argv, "--chunks", "1", "2"]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["chunk"] for r in rows] == [1, 2] and all("steady_steps_per_s" in r for r in rows)
+    assert rows[0]["final_nll"] == pytest.approx(rows[1]["final_nll"], rel=1e-4)
+    with pytest.raises(SystemExit):
+        bc_chunk.main([*argv, "--chunks", "0"])
+
+
 def test_policy_shift_is_zero_against_itself_and_sees_another_run(tmp_path, capsys):
     """bench/policy_shift.py: a checkpoint scored against itself shifts by exactly nothing; a policy
     trained further differs in its outputs and (BC trains every group) in the groups fine-tuning

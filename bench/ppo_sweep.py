@@ -15,7 +15,8 @@ with sampled actions (the policy fine-tuning trains; `--greedy` adds greedy scor
 the pipeline's tasks-* steps (seed + 17, + 18), padded as there so the compiled evaluator is shared.
 
 Writes `<out-dir>/sweep.jsonl`, one row per evaluation point as it ends (so a run cut short keeps
-what finished): run, reward, lr, episodes, the last iteration's metrics, and per evaluation mode the
+what finished; `<out-dir>/sweep.png` draws them at the end, `plots.sweep_curves`): run, reward, lr,
+episodes, the last iteration's metrics, and per evaluation mode the
 mean over tasks, per-task rates and each episode's success. `--deadline S` stops before a step that
 would start after S seconds from process start. Run again with the same --out-dir, it continues: the
 evaluation points already in sweep.jsonl are skipped (fine-tuning resumes from each run's last
@@ -155,6 +156,12 @@ def main(argv=None) -> int:
             write({"run": name, "reward": reward, "lr": lr, "episodes": done * cfg.num_envs,
                    "train_s": round(train_s, 1), "last": rows[-1], "eval": score(params)})  # fmt: skip
     print(f"done in {time.perf_counter() - T_START:.0f} s -> {log}")
+    try:
+        from rftf_jax import plots
+
+        plots.sweep_curves([json.loads(x) for x in log.read_text().splitlines()], out / "sweep.png")
+    except ImportError:  # matplotlib is the optional `plot` extra
+        pass
     return 0
 
 

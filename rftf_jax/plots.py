@@ -1,5 +1,6 @@
 """Figures of a protocol run as PNG (matplotlib, the `plot` extra): the value model's training (the
-paper's Figure 3), value curves over an episode's time (Figure 4), and the fine-tuning curves.
+paper's Figure 3), value curves over an episode's time (Figure 4), the fine-tuning curves, and a
+fine-tuning sweep's held-out success (`sweep_curves`).
 
     from rftf_jax import plots
     plots.plot_run("results/tiny")      # -> the paths written under results/tiny/figures/
@@ -114,6 +115,40 @@ def finetune_curves(curves: dict[str, list[dict]], path) -> Path:
     ax_s.set(xlabel="episodes", ylabel="success rate (training rollouts)", title="fine-tuning")
     ax_k.set(xlabel="episodes", ylabel="KL to the base policy", title="fine-tuning: KL")
     ax_s.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def sweep_curves(rows: list[dict], path) -> Path:
+    """Held-out single-task success against fine-tuning episodes, a line per run of a fine-tuning
+    sweep (`bench/ppo_sweep.py`'s sweep.jsonl rows: run, reward, lr, episodes and per evaluation mode
+    the mean over tasks), a panel per mode; each line starts at the base policy's row (episodes 0),
+    dense solid, sparse dashed, a colour per learning rate."""
+    plt = _plt()
+    base = next((r for r in rows if r["run"] == "base"), None)
+    modes = list((base or rows[0])["eval"])
+    runs: dict[str, list[dict]] = {}
+    for r in rows:
+        if r["run"] != "base":
+            runs.setdefault(r["run"], []).append(r)
+    lrs = sorted({rs[0]["lr"] for rs in runs.values()})
+    fig, axes = plt.subplots(1, len(modes), figsize=(4.6 * len(modes), 3.4), squeeze=False)
+    for ax, mode in zip(axes[0], modes, strict=True):
+        for name, rs in runs.items():
+            rs = sorted(rs, key=lambda r: r["episodes"])
+            pts = ([(0, base["eval"][mode]["mean_task_success"])] if base else []) + [
+                (r["episodes"], r["eval"][mode]["mean_task_success"]) for r in rs if mode in r["eval"]
+            ]
+            style = "--" if rs[0]["reward"] == "sparse" else "-"
+            colour = f"C{lrs.index(rs[0]['lr'])}"
+            ax.plot(*zip(*pts, strict=True), style, marker=".", color=colour, label=name)
+        if base:
+            ax.axhline(base["eval"][mode]["mean_task_success"], color="0.6", lw=0.8, zorder=0)
+        ax.set(xlabel="fine-tuning episodes", ylabel="single-task success (held-out setups)",
+               title=f"fine-tuning sweep, {mode} actions")  # fmt: skip
+    axes[0][-1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -7,9 +7,10 @@
 # the BC budget runs (~400 s on an H100 in session 29's stamps); a step already stamped is skipped.
 # The sweep continues what runs/sweep holds (bench/ppo_sweep.py skips logged rows), so the same command
 # may run in several calls on one warm machine, each cut at BUDGET seconds. Results land in $OUT
-# (sweep.jsonl, the runs' metrics); KEEP names runs whose last checkpoint comes back too, BRING=1 the
-# base policy and value model (carry them back as carry/ckpt_*.tar, carry/stamps.tar); BENCH_BC=1
-# times BC with one step per device call against 20 (bench/bc_chunk.py).
+# (sweep.jsonl; logs.tar: the logs, settings and the runs' metrics); KEEP names runs whose last
+# checkpoint comes back too, BRING=1 the base policy and value model (carry them back as
+# carry/ckpt_*.tar, carry/stamps.tar); BENCH_BC=1 times BC with one step per device call against 20
+# (bench/bc_chunk.py). Session 30 (H200): BUILD=1 BRING=1 BENCH_BC=1 ran the build in 191 s.
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 R=${R:-results/paper}
@@ -42,7 +43,11 @@ if [ -d $R/value ] && [ "$left" -gt "${MIN_LEFT:-200}" ]; then
     | tr '\r' '\n' | grep -v '^$' >>"$OUT/sweep.log"
   echo "sweep exit ${PIPESTATUS[0]}"; grep -E "episodes:|done in|Error|error" "$OUT/sweep.log" | tail -n 30
 fi
-cp runs/sweep/sweep.jsonl runs/sweep/settings.json runs/sweep/*.metrics.jsonl "$OUT/" 2>/dev/null
+# a call returns at most 8 files (session 30 lost a sweep.jsonl to that): sweep.jsonl on its own, the
+# small files in one logs.tar, then the checkpoints
+cp runs/sweep/sweep.jsonl "$OUT/" 2>/dev/null
+(cd runs/sweep 2>/dev/null && tar cf "$OUT/logs.tar" settings.json ./*.metrics.jsonl 2>/dev/null)
+(cd "$OUT" && tar rf logs.tar sweep.log build.log bc_chunk.json 2>/dev/null; rm -f sweep.log build.log bc_chunk.json)
 for k in ${KEEP:-}; do
   last=$(ls -d runs/sweep/"$k"/[0-9]* 2>/dev/null | sort -V | tail -n 1)
   [ -n "$last" ] && tar cf "$OUT/ckpt_$k.tar" "$last" "runs/sweep/$k/config.json"

@@ -50,3 +50,14 @@ def test_normalized_ignores_invalid_entries():
     np.testing.assert_allclose(y[:3], [0.0, 1.0, 0.5])
     assert np.isnan(y[3])
     assert (plots.normalized([1.0, 1.0]) == 0).all()
+
+
+def test_a_sweeps_curves_start_at_the_base_row(tmp_path):
+    ev = lambda x: {"sample": {"mean_task_success": x}, "greedy": {"mean_task_success": x / 2}}  # noqa: E731
+    rows = [{"run": "base", "reward": None, "lr": 0.0, "episodes": 0, "eval": ev(0.4)}]
+    for reward, lr in (("dense", 1e-3), ("sparse", 1e-3), ("dense", 3e-4)):
+        name = f"{reward}-lr{lr:g}"
+        rows += [{"run": name, "reward": reward, "lr": lr, "episodes": e, "eval": ev(0.4 + e / 1e4)}
+                 for e in (1000, 2000)]  # fmt: skip
+    out = plots.sweep_curves(rows, tmp_path / "sweep.png")
+    assert out.exists() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

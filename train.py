@@ -62,6 +62,10 @@ def main(argv: list[str] | None = None) -> int:
         "--lr", type=float, default=None, help="ppo: action-head learning rate (default: the preset's)"
     )
     parser.add_argument(
+        "--kl-estimator", default=None, choices=("k3", "k2"),
+        help="ppo: the KL penalty's estimator (default: the preset's, k3; k2 grows as d^2, not exp(d))",
+    )  # fmt: skip
+    parser.add_argument(
         "--preset",
         default="paper",
         choices=("paper", "paper-token", "paper-rel", "paper-handles", "tiny"),
@@ -254,6 +258,8 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     )
     if args.lr is not None:  # lr 0 keeps the policy as it is: the same setups and keys, no learning
         cfg = dataclasses.replace(cfg, lr=args.lr)
+    if args.kl_estimator is not None:
+        cfg = dataclasses.replace(cfg, kl_estimator=args.kl_estimator)
     iterations = max(1, -(-args.episodes // cfg.num_envs))
     out = args.out or f"runs/ppo/{args.env}-{args.reward}"
     env = make_env(scenes, impl=args.impl, batch=cfg.num_envs)

@@ -9,8 +9,9 @@ and checkpoints pair episode by episode.
         --eval-episodes 1 --out-dir /tmp/s  # 2 envs x 3 steps, 3-step evaluations: that it runs (CPU)
 
 Every run uses the paper preset's fine-tuning config (rftf_jax/pipeline.py) apart from the reward and
-the lr, fine-tunes in --env (fine-tuning phrasings), and shares one compiled iteration with the others
-(reward and lr are arguments of the program, `finetune.make_train_iteration`). The evaluation acts
+the lr (and --kl-estimator, for all runs), fine-tunes in --env (fine-tuning phrasings), and shares one
+compiled iteration with the others (reward and lr are arguments of the program,
+`finetune.make_train_iteration`). The evaluation acts
 with sampled actions (the policy fine-tuning trains; `--greedy` adds greedy scoring) on the setups of
 the pipeline's tasks-* steps (seed + 17, + 18), padded as there so the compiled evaluator is shared.
 
@@ -55,6 +56,8 @@ def main(argv=None) -> int:
     p.add_argument("--eval-every", type=int, default=1000, help="episodes between evaluations")
     p.add_argument("--eval-episodes", type=int, default=20, help="episodes per task")
     p.add_argument("--greedy", action="store_true", help="also score with greedy actions")
+    p.add_argument("--kl-estimator", default="k3", choices=("k3", "k2"),
+                   help="ppo.kl_to_reference's estimator for every run (k2: runs named ...-k2)")  # fmt: skip
     p.add_argument("--smoke", action="store_true", help="2 envs x 3 steps, 3-step evaluations (tests)")
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--seed", type=int, default=0)
@@ -139,8 +142,8 @@ def main(argv=None) -> int:
     if ("base", 0) not in logged:
         write({"run": "base", "reward": None, "lr": 0.0, "episodes": 0, "eval": score(policy)})
     for reward, lr in args.runs:
-        name = f"{reward}-lr{lr:g}"
-        cfg = dataclasses.replace(base_cfg, dense=reward == "dense", lr=lr)
+        name = f"{reward}-lr{lr:g}" + ("" if args.kl_estimator == "k3" else f"-{args.kl_estimator}")
+        cfg = dataclasses.replace(base_cfg, dense=reward == "dense", lr=lr, kl_estimator=args.kl_estimator)
         ckpt = out / name
         done = 0
         while done < iterations and not late():

@@ -44,6 +44,8 @@ class FinetuneConfig:
     lr: Adam learning rate of the action head (paper: 1e-7).
     epochs, minibatches: PPO passes over an iteration's steps and minibatches per pass.
     kl_coef, kl_target: initial KL coefficient and the adaptive target.
+    kl_estimator: "k3" (the issue's exp(d) - d - 1) or "k2" (d^2 / 2), `ppo.kl_to_reference`; k3
+      blows up once the policy moves far from the actions it sampled (session 30, lr >= 1e-3).
     dense: shaped rewards (True) or the sparse ablation (rewards 0, A = eta * I).
     tasks: fine-tune on these tasks only (names; None: every task applicable at reset), e.g. the
       tasks a small base policy was trained on.
@@ -63,6 +65,11 @@ class FinetuneConfig:
     kl_target: float = 0.01
     dense: bool = True
     tasks: tuple[str, ...] | None = None
+    kl_estimator: str = dataclasses.field(default="k3", metadata={"new_field": True})
+
+    def __post_init__(self):
+        if self.kl_estimator not in ppo.KL_ESTIMATORS:
+            raise ValueError(f"kl_estimator must be one of {ppo.KL_ESTIMATORS}, got {self.kl_estimator!r}")
 
 
 @struct.dataclass
@@ -189,7 +196,7 @@ def make_train_iteration(
             x, a, lo, lr_, ad, m = mb
             logp = logp_of(params, x, a)
             surr, sm = ppo.clipped_surrogate(logp, lo, ad, m, cfg.clip_eps)
-            kl = ppo.kl_to_reference(logp, lr_, m)
+            kl = ppo.kl_to_reference(logp, lr_, m, cfg.kl_estimator)
             return surr + state.kl_coef * kl, (kl, sm.clip_fraction)
 
         def epoch(carry, k):
@@ -320,8 +327,11 @@ def train_ppo(
     out_dir = Path(out_dir)
     state = parallel.replicate(init_state(cfg, policy_params, value_params, jax.random.PRNGKey(seed)), mesh)
     progress = progress and parallel.is_main_process()
+    # a field added after runs were saved counts only away from its default, so they still resume
+    fields = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
+              if not (f.metadata.get("new_field") and getattr(cfg, f.name) == f.default)}  # fmt: skip
     run_config = {"stage": "ppo", "scenes": [int(s) for s in scene_ids], "seed": seed,
-                  **dataclasses.asdict(cfg), "model": dataclasses.asdict(mcfg)}  # fmt: skip
+                  **fields, "model": dataclasses.asdict(mcfg)}  # fmt: skip
     if checkpoint.latest_step(out_dir) is not None:
         state = checkpoint.restore(out_dir, state, config=run_config)
         if progress:

@@ -104,26 +104,38 @@ def clipped_surrogate(
     return loss, metrics
 
 
-def kl_to_reference(logp: Array, logp_ref: Array, valid: Array) -> Array:
-    """k3 estimate of KL(pi_theta || pi_ref) from actions sampled by (about) pi_theta.
+KL_ESTIMATORS = ("k3", "k2")
+
+
+def kl_to_reference(logp: Array, logp_ref: Array, valid: Array, estimator: str = "k3") -> Array:
+    """Estimate of KL(pi_theta || pi_ref) from actions sampled by (about) pi_theta.
 
         d_t = sg(logp_ref_t) - logp_t,
-        KL ~= (1 / |V|) sum_{t in V} exp(d_t) - d_t - 1   (>= 0 termwise; 0 iff logp == logp_ref),
+        k3 (default, the issue's):  KL ~= (1 / |V|) sum_{t in V} exp(d_t) - d_t - 1,
+        k2:                         KL ~= (1 / |V|) sum_{t in V} d_t^2 / 2,
 
-    evaluated as expm1(d) - d for precision at small d. 0 when no step is valid.
+    both >= 0 termwise, 0 iff logp == logp_ref, and equal to second order in d. k3 is evaluated as
+    expm1(d) - d for precision at small d. The actions come from the rollout policy, so once the
+    updated policy gives them far less probability than the base does (d of tens of nats, seen at
+    lr >= 1e-3 in session 30), k3 and its gradient grow as exp(d) (to 3.8e10); k2 grows as d^2 and
+    its gradient as d. 0 when no step is valid.
 
     Args:
       logp: [...] float, log pi_theta(a_t | s_t), differentiated.
       logp_ref: [...] float, log-probs under the frozen reference (base) policy.
       valid: [...] bool.
+      estimator: "k3" or "k2" (static).
 
     Returns:
       scalar.
     """
+    if estimator not in KL_ESTIMATORS:
+        raise ValueError(f"estimator must be one of {KL_ESTIMATORS}, got {estimator!r}")
     chex.assert_equal_shape([logp, logp_ref, valid])
     valid = valid.astype(bool)
     d = jnp.where(valid, jax.lax.stop_gradient(logp_ref) - logp, 0.0)
-    return _masked_mean(jnp.expm1(d) - d, valid)
+    terms = jnp.expm1(d) - d if estimator == "k3" else 0.5 * jnp.square(d)
+    return _masked_mean(terms, valid)
 
 
 def adapt_kl_coef(

@@ -340,6 +340,15 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     assert [(r["run"], r["episodes"]) for r in again[5:]] == [("dense-lr0.003", 2), ("dense-lr0.003", 4)]
     with pytest.raises(SystemExit):  # other setups than the rows there
         ppo_sweep.main([*argv[:-4], "--eval-episodes", "2", *argv[-2:], "--runs", "dense:1e-3"])
+    # the k2 KL estimator: runs of their own; a default-valued new field stays out of the saved config
+    # (so runs saved before it existed still resume), a non-default one is in it
+    assert ppo_sweep.main([*argv, "--kl-estimator", "k2", "--runs", "dense:1e-3"]) == 0
+    k2 = [json.loads(x) for x in (tmp_path / "s" / "sweep.jsonl").read_text().splitlines()][7:]
+    assert [(r["run"], r["episodes"]) for r in k2] == [("dense-lr0.001-k2", 2), ("dense-lr0.001-k2", 4)]
+    assert "kl_estimator" not in json.loads((tmp_path / "s" / "dense-lr0.001" / "config.json").read_text())
+    assert (
+        json.loads((tmp_path / "s" / "dense-lr0.001-k2" / "config.json").read_text())["kl_estimator"] == "k2"
+    )
 
 
 def test_bc_chunk_times_each_chunk_size(tmp_path):

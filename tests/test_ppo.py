@@ -132,6 +132,33 @@ def test_kl_hand_worked_and_positive():
         assert float(kl_to_reference(a, b, np.ones(7, bool))) > 0
 
 
+def test_kl_k2_hand_worked_and_quadratic_where_k3_explodes():
+    k2 = jit_numpy(ppo.kl_to_reference, static_argnames="estimator")
+    # d = [ln 2, -ln 2, (invalid)]: (ln 2)^2 / 2 twice, mean (ln 2)^2 / 2
+    logp = np.array([-1.0, -1.0, -1.0])
+    logp_ref = logp + np.array([math.log(2.0), -math.log(2.0), 50.0])
+    valid = np.array([1, 1, 0], bool)
+    np.testing.assert_allclose(k2(logp, logp_ref, valid, estimator="k2"), math.log(2.0) ** 2 / 2, rtol=1e-6)
+    # to second order in d the two agree; at d = 30 nats (a policy far from its samples) k3 is ~1e13
+    small = np.array([1e-2, -1e-2])
+    a = k2(np.zeros(2), small, np.ones(2, bool), estimator="k2")
+    b = k2(np.zeros(2), small, np.ones(2, bool), estimator="k3")
+    np.testing.assert_allclose(a, b, rtol=1e-2)
+    far = np.array([30.0])
+    assert float(k2(np.zeros(1), far, np.ones(1, bool), estimator="k2")) == 450.0
+    assert float(k2(np.zeros(1), far, np.ones(1, bool), estimator="k3")) > 1e12
+    g = jit_numpy(jax.grad(ppo.kl_to_reference), static_argnames="estimator")(
+        np.zeros(1), far, np.ones(1, bool), estimator="k2"
+    )
+    np.testing.assert_allclose(g, [-30.0])  # d/dlogp d^2 / 2 = -d
+    with pytest.raises(ValueError, match="estimator"):
+        ppo.kl_to_reference(logp, logp_ref, valid, estimator="k1")
+    from rftf_jax import finetune
+
+    with pytest.raises(ValueError, match="kl_estimator"):
+        finetune.FinetuneConfig(kl_estimator="k1")
+
+
 def test_kl_gradient_only_through_logp():
     logp, logp_ref = np.array([-1.0, -2.0]), np.array([-1.5, -1.0])
     g, g_ref = jit_numpy(jax.grad(ppo.kl_to_reference, argnums=(0, 1)))(logp, logp_ref, np.ones(2, bool))

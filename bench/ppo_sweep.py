@@ -11,14 +11,14 @@ and checkpoints pair episode by episode.
 Every run uses the paper preset's fine-tuning config (rftf_jax/pipeline.py) apart from the reward and
 the lr (and --kl-estimator, for all runs), fine-tunes in --env (fine-tuning phrasings), and shares one
 compiled iteration with the others (reward and lr are arguments of the program,
-`finetune.make_train_iteration`). The evaluation acts
-with sampled actions (the policy fine-tuning trains; `--greedy` adds greedy scoring) on the setups of
-the pipeline's tasks-* steps (seed + 17, + 18), padded as there so the compiled evaluator is shared.
+`finetune.make_train_iteration`). The evaluation acts with sampled actions (the policy fine-tuning
+trains; `--greedy` adds greedy scoring) on the setups of the pipeline's tasks-* steps (seed + 17,
++ 18), padded as there so the compiled evaluator is shared.
 
 Writes `<out-dir>/sweep.jsonl`, one row per evaluation point as it ends (so a run cut short keeps
 what finished; `<out-dir>/sweep.png` draws them at the end, `plots.sweep_curves`): run, reward, lr,
-episodes, the last iteration's metrics, and per evaluation mode the
-mean over tasks, per-task rates and each episode's success. `--deadline S` stops before a step that
+episodes, the last iteration's metrics, and per evaluation mode the mean over tasks, per-task rates
+and each episode's success. `--deadline S` stops before a step that
 would start after S seconds from process start. Run again with the same --out-dir, it continues: the
 evaluation points already in sweep.jsonl are skipped (fine-tuning resumes from each run's last
 checkpoint), so a sweep may span several GPU calls on one warm machine, or grow by new --runs.

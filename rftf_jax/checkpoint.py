@@ -71,6 +71,17 @@ def _manager(directory: Path, keep: int | None = DEFAULT_KEEP, create: bool = Fa
     return ocp.CheckpointManager(directory, options=options)
 
 
+def config_fields(config: Any) -> dict[str, Any]:
+    """A config dataclass's fields as a dict (one level, values as they are), leaving out each field
+    added after runs were saved (field metadata ``new_field``) while it holds its default: the
+    configs and stamps of those runs still match."""
+    return {
+        f.name: getattr(config, f.name)
+        for f in dataclasses.fields(config)
+        if not (f.metadata.get("new_field") and getattr(config, f.name) == f.default)
+    }
+
+
 def _normalise(config: Any) -> dict:
     if dataclasses.is_dataclass(config) and not isinstance(config, type):
         config = dataclasses.asdict(config)

@@ -327,11 +327,8 @@ def train_ppo(
     out_dir = Path(out_dir)
     state = parallel.replicate(init_state(cfg, policy_params, value_params, jax.random.PRNGKey(seed)), mesh)
     progress = progress and parallel.is_main_process()
-    # a field added after runs were saved counts only away from its default, so they still resume
-    fields = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
-              if not (f.metadata.get("new_field") and getattr(cfg, f.name) == f.default)}  # fmt: skip
     run_config = {"stage": "ppo", "scenes": [int(s) for s in scene_ids], "seed": seed,
-                  **fields, "model": dataclasses.asdict(mcfg)}  # fmt: skip
+                  **checkpoint.config_fields(cfg), "model": dataclasses.asdict(mcfg)}  # fmt: skip
     if checkpoint.latest_step(out_dir) is not None:
         state = checkpoint.restore(out_dir, state, config=run_config)
         if progress:

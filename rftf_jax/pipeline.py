@@ -230,13 +230,7 @@ def _device() -> str:
 
 def _jsonable(x: Any) -> Any:
     if dataclasses.is_dataclass(x):
-        # a field added after runs were stamped counts only away from its default (metadata
-        # "new_field"), so the stamps of those runs stay valid
-        fields = dataclasses.fields(x)
-        return _jsonable({
-            f.name: getattr(x, f.name) for f in fields
-            if not (f.metadata.get("new_field") and getattr(x, f.name) == f.default)
-        })  # fmt: skip
+        return _jsonable(checkpoint.config_fields(x))  # stamps made before a new field stay valid
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):

@@ -99,8 +99,9 @@ def test_a_worker_that_stops_is_reported_and_a_stale_stamp_is_not_taken(tmp_path
 
 
 def test_a_field_added_later_keeps_old_stamps_valid_at_its_default():
-    """`BCConfig.layout_mix` came after runs were stamped: at its default the bc step's hash is the
-    one it had without the field; set, the config (so the hash) differs."""
+    """`BCConfig.layout_mix` (and `FinetuneConfig.kl_estimator`) came after runs were stamped: at its
+    default the step's hash is the one it had without the field; set, the config (so the hash)
+    differs."""
     from rftf_jax import bc
 
     cfg = pipeline.get_preset("tiny").bc
@@ -111,6 +112,10 @@ def test_a_field_added_later_keeps_old_stamps_valid_at_its_default():
     assert pipeline._jsonable(mixed)["layout_mix"] == 0.5
     assert pipeline._digest(mixed) != pipeline._digest(cfg)
     assert isinstance(cfg, bc.BCConfig)
+    # the same for FinetuneConfig.kl_estimator (session 30): the ppo steps' stamps stay valid
+    ppo_cfg = pipeline.get_preset("paper").ppo
+    assert "kl_estimator" not in pipeline._jsonable(ppo_cfg)
+    assert pipeline._jsonable(dataclasses.replace(ppo_cfg, kl_estimator="k2"))["kl_estimator"] == "k2"
 
 
 def test_step_owners():

@@ -166,19 +166,20 @@ def bc_loss(params, batch: dict, cfg: BCConfig, table: jax.Array) -> tuple[jax.A
     return loss, {"nll": nll, "sq_err": sq, "mean_abs_err": jnp.abs(mean - arm).mean()}
 
 
-def make_train_step(cfg: BCConfig, tx: optax.GradientTransformation, table: jax.Array):
-    """(params, opt_state, batch) -> (params, opt_state, metrics), jitted."""
+def _update(cfg: BCConfig, tx: optax.GradientTransformation, table: jax.Array):
+    """(params, opt_state, batch) -> (params, opt_state, metrics): one BC step, not jitted."""
 
-    def loss_fn(params, batch):
-        return bc_loss(params, batch, cfg, table)
-
-    @jax.jit
-    def step(params, opt_state, batch):
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+    def update(params, opt_state, batch):
+        (_, metrics), grads = jax.value_and_grad(bc_loss, has_aux=True)(params, batch, cfg, table)
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, metrics
 
-    return step
+    return update
+
+
+def make_train_step(cfg: BCConfig, tx: optax.GradientTransformation, table: jax.Array):
+    """(params, opt_state, batch) -> (params, opt_state, metrics), jitted."""
+    return jax.jit(_update(cfg, tx, table))
 
 
 def make_train_steps(cfg: BCConfig, tx: optax.GradientTransformation, table: jax.Array):
@@ -186,15 +187,11 @@ def make_train_steps(cfg: BCConfig, tx: optax.GradientTransformation, table: jax
     `make_train_step` over batches stacked on a leading axis [K, ...], in order, in one `lax.scan`;
     metrics are the last step's. One call per K steps: the paper-size step is a few ms of small
     kernels on a GPU, where a dispatch and a host-to-device copy per step would cost as much."""
-
-    def loss_fn(params, batch):
-        return bc_loss(params, batch, cfg, table)
+    update = _update(cfg, tx, table)
 
     def body(carry, batch):
-        params, opt_state = carry
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), metrics
+        params, opt_state, metrics = update(*carry, batch)
+        return (params, opt_state), metrics
 
     @functools.partial(jax.jit, donate_argnums=(0, 1))
     def steps(params, opt_state, batches):
@@ -267,9 +264,9 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True, chunk: in
             params, opt_state, metrics = steps_fn(params, opt_state, stacked)
         else:
             params, opt_state, metrics = step_fn(params, opt_state, batch_at(done))
-        printed_before = (done - 1) // 20 if done > start else -1
         done += n
-        if progress and ((done - 1) // 20 != printed_before or done == cfg.steps):
+        # a line after each 20th step (steps 1, 21, 41, ...), as one step at a time printed
+        if progress and ((done - 1) // 20 != (done - n - 1) // 20 or done == cfg.steps):
             rate = (done - start) / (time.perf_counter() - t0)
             print(
                 f"\rstep {done}/{cfg.steps}  nll {float(metrics['nll']):.3f}  {rate:.1f} steps/s  "

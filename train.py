@@ -66,6 +66,10 @@ def main(argv: list[str] | None = None) -> int:
         help="ppo: the KL penalty's estimator (default: the preset's, k3; k2 grows as d^2, not exp(d))",
     )  # fmt: skip
     parser.add_argument(
+        "--adv-norm", default=None, choices=("none", "batch", "task"),
+        help="ppo: centre and scale the advantages over the batch or per task (default: the preset's, none)",
+    )  # fmt: skip
+    parser.add_argument(
         "--preset",
         default="paper",
         choices=("paper", "paper-token", "paper-rel", "paper-handles", "tiny"),
@@ -260,6 +264,8 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, lr=args.lr)
     if args.kl_estimator is not None:
         cfg = dataclasses.replace(cfg, kl_estimator=args.kl_estimator)
+    if args.adv_norm is not None:
+        cfg = dataclasses.replace(cfg, advantage_norm=args.adv_norm)
     iterations = max(1, -(-args.episodes // cfg.num_envs))
     out = args.out or f"runs/ppo/{args.env}-{args.reward}"
     env = make_env(scenes, impl=args.impl, batch=cfg.num_envs)

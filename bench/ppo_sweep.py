@@ -8,12 +8,13 @@ and checkpoints pair episode by episode.
     python bench/ppo_sweep.py --bc B --value V --smoke --runs dense:1e-3 --episodes 4 --eval-every 2 \
         --eval-episodes 1 --out-dir /tmp/s  # 2 envs x 3 steps, 3-step evaluations: that it runs (CPU)
 
-Every run uses the paper preset's fine-tuning config (rftf_jax/pipeline.py) apart from the reward and
-the lr (and --kl-estimator, for all runs), fine-tunes in --env (fine-tuning phrasings), and shares one
-compiled iteration with the others (reward and lr are arguments of the program,
-`finetune.make_train_iteration`). The evaluation acts with sampled actions (the policy fine-tuning
-trains; `--greedy` adds greedy scoring) on the setups of the pipeline's tasks-* steps (seed + 17,
-+ 18), padded as there so the compiled evaluator is shared.
+Every run uses the paper preset's fine-tuning config (rftf_jax/pipeline.py) apart from the reward, the
+lr and the advantage norm (a run REWARD:LR:NORM, NORM none, batch or task; --kl-estimator for all
+runs), fine-tunes in --env (fine-tuning phrasings), and shares one compiled iteration with the others
+of its norm (reward and lr are arguments of the program, `finetune.make_train_iteration`). The
+evaluation acts with sampled actions (the policy fine-tuning trains; `--greedy` adds greedy scoring)
+on the setups of the pipeline's tasks-* steps (seed + 17, + 18), padded as there so the compiled
+evaluator is shared.
 
 Writes `<out-dir>/sweep.jsonl`, one row per evaluation point as it ends (so a run cut short keeps
 what finished; `<out-dir>/sweep.png` draws them at the end, `plots.sweep_curves`): run, reward, lr,
@@ -39,11 +40,15 @@ from pathlib import Path  # noqa: E402
 import benchlib  # noqa: E402  (puts the repo root on sys.path)
 
 
-def parse_run(text: str) -> tuple[str, float]:
-    reward, _, lr = text.partition(":")
-    if reward not in ("dense", "sparse") or not lr:
-        raise argparse.ArgumentTypeError(f"a run is REWARD:LR with REWARD dense or sparse, got {text!r}")
-    return reward, float(lr)
+def parse_run(text: str) -> tuple[str, float, str]:
+    """REWARD:LR[:NORM] -> (reward, lr, advantage norm, "none" when not given)."""
+    parts = text.split(":")
+    reward, lr, norm = (parts + ["none"])[:3] if len(parts) in (2, 3) else ("", "", "")
+    if reward not in ("dense", "sparse") or not lr or norm not in ("none", "batch", "task"):
+        raise argparse.ArgumentTypeError(
+            f"a run is REWARD:LR[:NORM] with REWARD dense or sparse, NORM none, batch or task; got {text!r}"
+        )
+    return reward, float(lr), norm
 
 
 def main(argv=None) -> int:
@@ -51,7 +56,8 @@ def main(argv=None) -> int:
     p.add_argument("--bc", required=True, help="base policy checkpoint")
     p.add_argument("--value", required=True, help="value-model checkpoint")
     p.add_argument("--env", default="D", help="scenes to fine-tune in")
-    p.add_argument("--runs", nargs="+", type=parse_run, default=[("dense", 3e-4)], help="REWARD:LR ...")
+    p.add_argument("--runs", nargs="+", type=parse_run, default=[("dense", 3e-4, "none")],
+                   help="REWARD:LR[:NORM] ... (NORM: FinetuneConfig.advantage_norm, none)")  # fmt: skip
     p.add_argument("--episodes", type=int, default=3000)
     p.add_argument("--eval-every", type=int, default=1000, help="episodes between evaluations")
     p.add_argument("--eval-episodes", type=int, default=20, help="episodes per task")
@@ -141,9 +147,12 @@ def main(argv=None) -> int:
 
     if ("base", 0) not in logged:
         write({"run": "base", "reward": None, "lr": 0.0, "episodes": 0, "eval": score(policy)})
-    for reward, lr in args.runs:
-        name = f"{reward}-lr{lr:g}" + ("" if args.kl_estimator == "k3" else f"-{args.kl_estimator}")
-        cfg = dataclasses.replace(base_cfg, dense=reward == "dense", lr=lr, kl_estimator=args.kl_estimator)
+    for reward, lr, norm in args.runs:
+        name = f"{reward}-lr{lr:g}" + ("" if norm == "none" else f"-norm{norm}")
+        name += "" if args.kl_estimator == "k3" else f"-{args.kl_estimator}"
+        cfg = dataclasses.replace(
+            base_cfg, dense=reward == "dense", lr=lr, kl_estimator=args.kl_estimator, advantage_norm=norm
+        )
         ckpt = out / name
         done = 0
         while done < iterations and not late():
@@ -156,7 +165,7 @@ def main(argv=None) -> int:
             )
             train_s = time.perf_counter() - t0
             params, _ = bc.load_policy(ckpt)
-            write({"run": name, "reward": reward, "lr": lr, "episodes": done * cfg.num_envs,
+            write({"run": name, "reward": reward, "lr": lr, "adv_norm": norm, "episodes": done * cfg.num_envs,
                    "train_s": round(train_s, 1), "last": rows[-1], "eval": score(params)})  # fmt: skip
     print(f"done in {time.perf_counter() - T_START:.0f} s -> {log}")
     try:

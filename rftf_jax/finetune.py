@@ -46,6 +46,9 @@ class FinetuneConfig:
     kl_coef, kl_target: initial KL coefficient and the adaptive target.
     kl_estimator: "k3" (the issue's exp(d) - d - 1) or "k2" (d^2 / 2), `ppo.kl_to_reference`; k3
       blows up once the policy moves far from the actions it sampled (session 30, lr >= 1e-3).
+    advantage_norm: "none" (the paper's advantages as they are), "batch" (centred and scaled to unit
+      spread over the iteration's valid steps) or "task" (centred per task, then scaled),
+      `ppo.standardize_advantages`; not the paper's, a candidate for this benchmark (session 31).
     dense: shaped rewards (True) or the sparse ablation (rewards 0, A = eta * I).
     tasks: fine-tune on these tasks only (names; None: every task applicable at reset), e.g. the
       tasks a small base policy was trained on.
@@ -66,10 +69,15 @@ class FinetuneConfig:
     dense: bool = True
     tasks: tuple[str, ...] | None = None
     kl_estimator: str = dataclasses.field(default="k3", metadata={"new_field": True})
+    advantage_norm: str = dataclasses.field(default="none", metadata={"new_field": True})
 
     def __post_init__(self):
         if self.kl_estimator not in ppo.KL_ESTIMATORS:
             raise ValueError(f"kl_estimator must be one of {ppo.KL_ESTIMATORS}, got {self.kl_estimator!r}")
+        if self.advantage_norm not in ppo.ADVANTAGE_NORMS:
+            raise ValueError(
+                f"advantage_norm must be one of {ppo.ADVANTAGE_NORMS}, got {self.advantage_norm!r}"
+            )
 
 
 @struct.dataclass
@@ -179,6 +187,10 @@ def make_train_iteration(
         )(values, eps.valid, eps.success)
         # diverged episodes stay out of the loss: their failure is the simulator's, not the policy's
         act_valid = eps.valid[:, :-1] & eps.valid[:, 1:] & ~eps.diverged[:, None]
+        adv_used = adv
+        if cfg.advantage_norm != "none":
+            group = task if cfg.advantage_norm == "task" else None
+            adv_used = ppo.standardize_advantages(adv, act_valid, group, symbolic.NUM_TASKS)
         obs_act = tuple(x[:, :-1] for x in obs_all)  # frames in which the actions were taken
         x_all = shard(models.PolicyInput.flatten_frames(table[phrasing], *obs_act))
         actions = shard(eps.actions.reshape(n_steps, -1))
@@ -189,7 +201,7 @@ def make_train_iteration(
 
         logp_old = jax.lax.stop_gradient(logp_of(state.params, x_all, actions))
         logp_ref = jax.lax.stop_gradient(logp_of(state.ref_params, x_all, actions))
-        flat_adv, flat_valid = shard((adv.reshape(n_steps), act_valid.reshape(n_steps)))
+        flat_adv, flat_valid = shard((adv_used.reshape(n_steps), act_valid.reshape(n_steps)))
         tx = make_optimizer(cfg, state.params, lr)
 
         def loss_fn(params, mb):
@@ -227,7 +239,7 @@ def make_train_iteration(
             "env_steps": eps.length.sum(),
             "mean_value": (values * eps.valid).sum() / valid_states,
             "mean_reward": (rew * act_valid).sum() / jnp.maximum(act_valid.sum(), 1),
-            "mean_advantage": (adv * act_valid).sum() / jnp.maximum(act_valid.sum(), 1),
+            "mean_advantage": (adv * act_valid).sum() / jnp.maximum(act_valid.sum(), 1),  # before any norm
             "loss": loss[-1].mean(),
             "kl": kl[-1].mean(),
             "clip_fraction": clip[-1].mean(),

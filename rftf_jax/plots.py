@@ -125,7 +125,7 @@ def sweep_curves(rows: list[dict], path) -> Path:
     """Held-out single-task success against fine-tuning episodes, a line per run of a fine-tuning
     sweep (`bench/ppo_sweep.py`'s sweep.jsonl rows: run, reward, lr, episodes and per evaluation mode
     the mean over tasks), a panel per mode; each line starts at the base policy's row (episodes 0),
-    dense solid, sparse dashed, a colour per learning rate."""
+    dense solid, sparse dashed, a colour per learning rate, a marker per advantage norm."""
     plt = _plt()
     base = next((r for r in rows if r["run"] == "base"), None)
     modes = list((base or rows[0])["eval"])
@@ -143,7 +143,8 @@ def sweep_curves(rows: list[dict], path) -> Path:
             ]
             style = "--" if rs[0]["reward"] == "sparse" else "-"
             colour = f"C{lrs.index(rs[0]['lr'])}"
-            ax.plot(*zip(*pts, strict=True), style, marker=".", color=colour, label=name)
+            marker = {"batch": "^", "task": "s"}.get(rs[0].get("adv_norm"), ".")  # older rows: none
+            ax.plot(*zip(*pts, strict=True), style, marker=marker, ms=4, color=colour, label=name)
         if base:
             ax.axhline(base["eval"][mode]["mean_task_success"], color="0.6", lw=0.8, zorder=0)
         ax.set(xlabel="fine-tuning episodes", ylabel="single-task success (held-out setups)",

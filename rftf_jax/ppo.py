@@ -138,6 +138,50 @@ def kl_to_reference(logp: Array, logp_ref: Array, valid: Array, estimator: str =
     return _masked_mean(terms, valid)
 
 
+ADVANTAGE_NORMS = ("none", "batch", "task")
+
+
+def standardize_advantages(
+    advantages: Array,
+    valid: Array,
+    group: Array | None = None,
+    num_groups: int = 1,
+    eps: float = 1e-8,
+) -> Array:
+    """Advantages centred per group and scaled to unit spread over a batch of episodes.
+
+        c_{e,t} = A_{e,t} - mean_g,   mean_g = mean of A over the valid steps of group g's episodes,
+        A'_{e,t} = c_{e,t} / (std + eps),   std = sqrt(mean over all valid steps of c^2),
+
+    with g = group[e] (one group when ``group`` is None: the usual PPO batch normalisation). RFTF's
+    advantage is mostly the outcome term eta * I, the same for every step of an episode: centred
+    per task, a task whose episodes all fail (or all succeed) in the batch keeps only its shaped
+    part, and the others compare an episode with its task's mean instead of with zero. Zero at
+    invalid steps; all zeros when the valid advantages are constant within every group.
+
+    Args:
+      advantages: [N, T] float, e.g. `rewards.rftf_advantages` per episode.
+      valid: [N, T] bool.
+      group: [N] int in [0, num_groups), e.g. each episode's task id; None for one group.
+      num_groups: static number of groups.
+      eps: added to the spread.
+
+    Returns:
+      [N, T] float.
+    """
+    chex.assert_rank(advantages, 2)
+    chex.assert_equal_shape([advantages, valid])
+    valid = valid.astype(bool)
+    adv = jnp.where(valid, advantages, 0.0)
+    g = jnp.zeros(adv.shape[0], jnp.int32) if group is None else jnp.asarray(group, jnp.int32)
+    sums = jax.ops.segment_sum(adv.sum(1), g, num_groups)
+    counts = jax.ops.segment_sum(valid.sum(1).astype(adv.dtype), g, num_groups)
+    mean = sums / jnp.maximum(counts, 1.0)
+    centred = jnp.where(valid, adv - mean[g][:, None], 0.0)
+    std = jnp.sqrt(_masked_mean(jnp.square(centred), valid))
+    return (centred / (std + eps)).astype(advantages.dtype)
+
+
 def adapt_kl_coef(
     coef: float | Array,
     kl: float | Array,

@@ -340,15 +340,19 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     assert [(r["run"], r["episodes"]) for r in again[5:]] == [("dense-lr0.003", 2), ("dense-lr0.003", 4)]
     with pytest.raises(SystemExit):  # other setups than the rows there
         ppo_sweep.main([*argv[:-4], "--eval-episodes", "2", *argv[-2:], "--runs", "dense:1e-3"])
-    # the k2 KL estimator: runs of their own; a default-valued new field stays out of the saved config
-    # (so runs saved before it existed still resume), a non-default one is in it
-    assert ppo_sweep.main([*argv, "--kl-estimator", "k2", "--runs", "dense:1e-3"]) == 0
+    with pytest.raises(SystemExit):
+        ppo_sweep.main([*argv, "--runs", "dense:1e-3:median"])
+    # the k2 KL estimator and a per-task advantage norm (one compiled program for both): runs of their
+    # own; a default-valued new field stays out of the saved config (so runs saved before it existed
+    # still resume), a non-default one is in it
+    assert ppo_sweep.main([*argv, "--kl-estimator", "k2", "--runs", "dense:1e-3:task"]) == 0
     k2 = [json.loads(x) for x in (tmp_path / "s" / "sweep.jsonl").read_text().splitlines()][7:]
-    assert [(r["run"], r["episodes"]) for r in k2] == [("dense-lr0.001-k2", 2), ("dense-lr0.001-k2", 4)]
-    assert "kl_estimator" not in json.loads((tmp_path / "s" / "dense-lr0.001" / "config.json").read_text())
-    assert (
-        json.loads((tmp_path / "s" / "dense-lr0.001-k2" / "config.json").read_text())["kl_estimator"] == "k2"
-    )
+    name = "dense-lr0.001-normtask-k2"
+    assert [(r["run"], r["episodes"], r["adv_norm"]) for r in k2] == [(name, 2, "task"), (name, 4, "task")]
+    saved = json.loads((tmp_path / "s" / "dense-lr0.001" / "config.json").read_text())
+    assert "kl_estimator" not in saved and "advantage_norm" not in saved
+    saved = json.loads((tmp_path / "s" / name / "config.json").read_text())
+    assert (saved["kl_estimator"], saved["advantage_norm"]) == ("k2", "task")
 
 
 def test_bc_chunk_times_each_chunk_size(tmp_path):

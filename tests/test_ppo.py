@@ -167,6 +167,26 @@ def test_kl_gradient_only_through_logp():
     np.testing.assert_array_equal(g_ref, 0.0)
 
 
+def test_standardize_advantages_hand_worked():
+    """One group: the batch's mean and spread; per task: a task whose episodes all failed keeps
+    nothing, the others are compared with their task's mean; padding (even NaN) gives zeros."""
+    f = jit_numpy(ppo.standardize_advantages, static_argnames="num_groups")
+    both = np.ones((2, 2), bool)
+    batch = np.array([[3.0, 1.0], [-1.0, -3.0]])  # mean 0, spread sqrt(20 / 4)
+    np.testing.assert_allclose(f(batch, both), batch / 5**0.5, rtol=1e-6)
+    adv = np.array([[1.0, 1.0, np.nan], [-1.0, -1.0, -1.0], [0.25, 7.0, 7.0]])
+    valid = np.array([[1, 1, 0], [1, 1, 1], [1, 0, 0]], bool)
+    # task 0 (episodes 0 and 2): mean of 1, 1, 0.25 = 0.75; task 1: -1 everywhere, centred to 0;
+    # centred 0.25, 0.25, -0.5 and three zeros: std = sqrt(0.375 / 6) = 0.25
+    out = f(adv, valid, np.array([0, 1, 0]), num_groups=3)
+    np.testing.assert_allclose(out, [[1, 1, 0], [0, 0, 0], [-2, 0, 0]], atol=1e-6)
+    np.testing.assert_array_equal(f(np.full((2, 3), -1.0), np.ones((2, 3), bool)), 0.0)  # constant: zeros
+    from rftf_jax import finetune
+
+    with pytest.raises(ValueError, match="advantage_norm"):
+        finetune.FinetuneConfig(advantage_norm="median")
+
+
 @pytest.mark.parametrize(
     "kl, expected",
     [(0.02, 0.2), (0.005, 0.05), (0.01, 0.1), (0.015, 0.1), (0.01 / 1.5, 0.1), (0.0151, 0.2)],

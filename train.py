@@ -65,6 +65,10 @@ def main(argv: list[str] | None = None) -> int:
         "--kl-estimator", default=None, choices=("k3", "k2"),
         help="ppo: the KL penalty's estimator (default: the preset's, k3; k2 grows as d^2, not exp(d))",
     )  # fmt: skip
+    parser.add_argument("--kl-coef", type=float, default=None,
+                        help="ppo: initial KL coefficient (default: the preset's; 0: none)")  # fmt: skip
+    parser.add_argument("--kl-target", type=float, default=None,
+                        help="ppo: the adaptive KL coefficient's target (default: the preset's)")  # fmt: skip
     parser.add_argument(
         "--adv-norm", default=None, choices=("none", "batch", "task"),
         help="ppo: centre and scale the advantages over the batch or per task (default: the preset's, none)",
@@ -241,8 +245,9 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from rftf_jax import bc, finetune, pipeline, value_train
     from rftf_jax.envs import PlaytableEnv, make_env, parse_scenes
 
-    if args.lr is not None and not args.lr >= 0:
-        parser.error(f"--lr must be >= 0, got {args.lr}")
+    for flag in ("lr", "kl_coef", "kl_target"):
+        if getattr(args, flag) is not None and not getattr(args, flag) >= 0:
+            parser.error(f"--{flag.replace('_', '-')} must be >= 0, got {getattr(args, flag)}")
     if args.init is None or args.value is None:
         parser.error(
             "--stage ppo needs --init <BC checkpoint> and --value <value-model checkpoint> "
@@ -266,6 +271,9 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, kl_estimator=args.kl_estimator)
     if args.adv_norm is not None:
         cfg = dataclasses.replace(cfg, advantage_norm=args.adv_norm)
+    for field in ("kl_coef", "kl_target"):  # kl_coef 0 stays 0: the adaptive rule only scales it
+        if getattr(args, field) is not None:
+            cfg = dataclasses.replace(cfg, **{field: getattr(args, field)})
     iterations = max(1, -(-args.episodes // cfg.num_envs))
     out = args.out or f"runs/ppo/{args.env}-{args.reward}"
     env = make_env(scenes, impl=args.impl, batch=cfg.num_envs)

@@ -64,6 +64,10 @@ def main(argv=None) -> int:
     p.add_argument("--greedy", action="store_true", help="also score with greedy actions")
     p.add_argument("--kl-estimator", default="k3", choices=("k3", "k2"),
                    help="ppo.kl_to_reference's estimator for every run (k2: runs named ...-k2)")  # fmt: skip
+    p.add_argument("--kl-coef", type=float, default=None,
+                   help="initial KL coefficient of every run (0: no penalty; runs named -klc0)")  # fmt: skip
+    p.add_argument("--kl-target", type=float, default=None,
+                   help="the adaptive KL target for every run (runs named ...-klt0.1)")  # fmt: skip
     p.add_argument("--smoke", action="store_true", help="2 envs x 3 steps, 3-step evaluations (tests)")
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--seed", type=int, default=0)
@@ -150,9 +154,14 @@ def main(argv=None) -> int:
     for reward, lr, norm in args.runs:
         name = f"{reward}-lr{lr:g}" + ("" if norm == "none" else f"-norm{norm}")
         name += "" if args.kl_estimator == "k3" else f"-{args.kl_estimator}"
+        name += "" if args.kl_coef is None else f"-klc{args.kl_coef:g}"
+        name += "" if args.kl_target is None else f"-klt{args.kl_target:g}"
         cfg = dataclasses.replace(
             base_cfg, dense=reward == "dense", lr=lr, kl_estimator=args.kl_estimator, advantage_norm=norm
         )
+        for field in ("kl_coef", "kl_target"):
+            if getattr(args, field) is not None:
+                cfg = dataclasses.replace(cfg, **{field: getattr(args, field)})
         ckpt = out / name
         done = 0
         while done < iterations and not late():
@@ -165,6 +174,8 @@ def main(argv=None) -> int:
             )
             train_s = time.perf_counter() - t0
             params, _ = bc.load_policy(ckpt)
+            if not rows:  # trained to `done` before a cut evaluation: its last logged iteration
+                rows = [json.loads((out / f"{name}.metrics.jsonl").read_text().splitlines()[-1])]
             write({"run": name, "reward": reward, "lr": lr, "adv_norm": norm, "episodes": done * cfg.num_envs,
                    "train_s": round(train_s, 1), "last": rows[-1], "eval": score(params)})  # fmt: skip
     print(f"done in {time.perf_counter() - T_START:.0f} s -> {log}")

@@ -255,8 +255,14 @@ def make_train_iteration(
         return new, metrics
 
     # One jitted function per (env, config up to `dense` and `lr`, model, mesh): within a process its
-    # compilation is reused by every run that differs only in the scenes, the reward or the lr.
-    memo_key = (id(env), dataclasses.replace(cfg, dense=True, lr=0.0), mcfg, id(mesh))
+    # compilation is reused by every run that differs only in the scenes, the reward, the lr or the KL
+    # coefficient's start and target (the coefficient is in the state, its target used outside).
+    memo_key = (
+        id(env),
+        dataclasses.replace(cfg, dense=True, lr=0.0, kl_coef=0.0, kl_target=0.0),
+        mcfg,
+        id(mesh),
+    )
     if memo_key not in _JITTED:
         if mesh is None:
             jitted = jax.jit(iteration, donate_argnums=0)

@@ -353,6 +353,10 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     assert "kl_estimator" not in saved and "advantage_norm" not in saved
     saved = json.loads((tmp_path / "s" / name / "config.json").read_text())
     assert (saved["kl_estimator"], saved["advantage_norm"]) == ("k2", "task")
+    # no KL penalty: a coefficient of 0 stays 0 whatever the KL
+    assert ppo_sweep.main([*argv, "--kl-coef", "0", "--runs", "dense:1e-3"]) == 0
+    nokl = [json.loads(x) for x in (tmp_path / "s" / "sweep.jsonl").read_text().splitlines()][9:]
+    assert [(r["run"], r["last"]["kl_coef"]) for r in nokl] == [("dense-lr0.001-klc0", 0.0)] * 2
 
 
 def test_bc_chunk_times_each_chunk_size(tmp_path):

@@ -22,6 +22,8 @@ def test_train_rejects_unknown_stage_and_scene():
     assert out.returncode == 2 and "/no/bc" in out.stderr
     out = run("train.py", "--stage", "ppo", "--init", "/no/bc", "--value", "/no/value", "--lr=-1e-5")
     assert out.returncode == 2 and "--lr must be >= 0" in out.stderr
+    out = run("train.py", "--stage", "ppo", "--init", "/no/bc", "--value", "/no/value", "--kl-target=-1")
+    assert out.returncode == 2 and "--kl-target must be >= 0" in out.stderr
     out = run("train.py", "--stage", "value", "--data", "/no/such/dataset")
     assert out.returncode == 2 and "/no/such/dataset" in out.stderr
     out = run("train.py", "--stage", "report", "--out", "/no/such/run")

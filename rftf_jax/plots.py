@@ -121,11 +121,23 @@ def finetune_curves(curves: dict[str, list[dict]], path) -> Path:
     return Path(path)
 
 
+def _paired_se(row: dict, base: dict | None, mode: str) -> float:
+    """Standard error of the per-episode difference between a sweep row and the base row (0 when
+    their episodes are not both there, as in rows whose per-episode results were not kept)."""
+    a = (row["eval"].get(mode) or {}).get("success")
+    b = ((base or {}).get("eval", {}).get(mode) or {}).get("success")
+    if not a or not b or len(a) != len(b) or len(a) < 2:
+        return 0.0
+    d = np.asarray(a, float) - np.asarray(b, float)
+    return float(d.std(ddof=1) / np.sqrt(d.size))
+
+
 def sweep_curves(rows: list[dict], path) -> Path:
     """Held-out single-task success against fine-tuning episodes, a line per run of a fine-tuning
     sweep (`bench/ppo_sweep.py`'s sweep.jsonl rows: run, reward, lr, episodes and per evaluation mode
     the mean over tasks), a panel per mode; each line starts at the base policy's row (episodes 0),
-    dense solid, sparse dashed, a colour per learning rate, a marker per advantage norm."""
+    dense solid, sparse dashed, a colour per learning rate and advantage norm (marked too); error bars
+    are the paired standard error against the base row, episode by episode."""
     plt = _plt()
     base = next((r for r in rows if r["run"] == "base"), None)
     modes = list((base or rows[0])["eval"])
@@ -133,18 +145,22 @@ def sweep_curves(rows: list[dict], path) -> Path:
     for r in rows:
         if r["run"] != "base":
             runs.setdefault(r["run"], []).append(r)
-    lrs = sorted({rs[0]["lr"] for rs in runs.values()})
+    norm = lambda r: r.get("adv_norm") or "none"  # noqa: E731  (rows before session 31: none)
+    colours = sorted({(rs[0]["lr"], norm(rs[0])) for rs in runs.values()})
     fig, axes = plt.subplots(1, len(modes), figsize=(4.6 * len(modes), 3.4), squeeze=False)
     for ax, mode in zip(axes[0], modes, strict=True):
         for name, rs in runs.items():
             rs = sorted(rs, key=lambda r: r["episodes"])
-            pts = ([(0, base["eval"][mode]["mean_task_success"])] if base else []) + [
-                (r["episodes"], r["eval"][mode]["mean_task_success"]) for r in rs if mode in r["eval"]
+            pts = ([(0, base["eval"][mode]["mean_task_success"], 0.0)] if base else []) + [
+                (r["episodes"], r["eval"][mode]["mean_task_success"], _paired_se(r, base, mode))
+                for r in rs
+                if mode in r["eval"]
             ]
             style = "--" if rs[0]["reward"] == "sparse" else "-"
-            colour = f"C{lrs.index(rs[0]['lr'])}"
-            marker = {"batch": "^", "task": "s"}.get(rs[0].get("adv_norm"), ".")  # older rows: none
-            ax.plot(*zip(*pts, strict=True), style, marker=marker, ms=4, color=colour, label=name)
+            colour = f"C{colours.index((rs[0]['lr'], norm(rs[0])))}"
+            marker = {"batch": "^", "task": "s"}.get(norm(rs[0]), ".")
+            x, y, se = zip(*pts, strict=True)
+            ax.errorbar(x, y, yerr=se, fmt=style, marker=marker, ms=4, capsize=2, color=colour, label=name)
         if base:
             ax.axhline(base["eval"][mode]["mean_task_success"], color="0.6", lw=0.8, zorder=0)
         ax.set(xlabel="fine-tuning episodes", ylabel="single-task success (held-out setups)",

@@ -357,6 +357,13 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     assert ppo_sweep.main([*argv, "--kl-coef", "0", "--runs", "dense:1e-3"]) == 0
     nokl = [json.loads(x) for x in (tmp_path / "s" / "sweep.jsonl").read_text().splitlines()][9:]
     assert [(r["run"], r["last"]["kl_coef"]) for r in nokl] == [("dense-lr0.001-klc0", 0.0)] * 2
+    # trained to a point whose evaluation was cut (a GPU call's end): scored from the checkpoint alone
+    log = tmp_path / "s" / "sweep.jsonl"
+    log.write_text("".join(x + "\n" for x in log.read_text().splitlines()[:-1]))
+    assert ppo_sweep.main([*argv, "--kl-coef", "0", "--runs", "dense:1e-3"]) == 0
+    redone = json.loads(log.read_text().splitlines()[-1])
+    assert (redone["episodes"], redone["last"]["iteration"]) == (4, 2)
+    assert redone["eval"]["sample"]["success"] == nokl[-1]["eval"]["sample"]["success"]
 
 
 def test_bc_chunk_times_each_chunk_size(tmp_path):

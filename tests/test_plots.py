@@ -61,3 +61,11 @@ def test_a_sweeps_curves_start_at_the_base_row(tmp_path):
                  for e in (1000, 2000)]  # fmt: skip
     out = plots.sweep_curves(rows, tmp_path / "sweep.png")
     assert out.exists() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_sweep_points_error_is_the_paired_standard_error():
+    base = {"eval": {"sample": {"success": [1, 0, 1, 0]}}}
+    row = {"eval": {"sample": {"success": [1, 1, 1, 0]}}}  # differences 0, 1, 0, 0: mean 0.25
+    assert plots._paired_se(row, base, "sample") == pytest.approx(0.5 / 2)  # std 0.5, sqrt(4)
+    assert plots._paired_se(row, base, "greedy") == 0.0  # a mode not scored
+    assert plots._paired_se({"eval": {"sample": {"mean_task_success": 0.5}}}, base, "sample") == 0.0

@@ -265,15 +265,11 @@ def _ppo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(
         pipeline.get_preset(args.preset, args.seed).ppo, dense=args.reward == "dense", tasks=tasks
     )
-    if args.lr is not None:  # lr 0 keeps the policy as it is: the same setups and keys, no learning
-        cfg = dataclasses.replace(cfg, lr=args.lr)
-    if args.kl_estimator is not None:
-        cfg = dataclasses.replace(cfg, kl_estimator=args.kl_estimator)
-    if args.adv_norm is not None:
-        cfg = dataclasses.replace(cfg, advantage_norm=args.adv_norm)
-    for field in ("kl_coef", "kl_target"):  # kl_coef 0 stays 0: the adaptive rule only scales it
-        if getattr(args, field) is not None:
-            cfg = dataclasses.replace(cfg, **{field: getattr(args, field)})
+    # lr 0 keeps the policy as it is (the same setups and keys, no learning); kl_coef 0 stays 0 (the
+    # adaptive rule only scales it): no KL penalty
+    flags = {"lr": args.lr, "kl_estimator": args.kl_estimator, "advantage_norm": args.adv_norm,
+             "kl_coef": args.kl_coef, "kl_target": args.kl_target}  # fmt: skip
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in flags.items() if v is not None})
     iterations = max(1, -(-args.episodes // cfg.num_envs))
     out = args.out or f"runs/ppo/{args.env}-{args.reward}"
     env = make_env(scenes, impl=args.impl, batch=cfg.num_envs)

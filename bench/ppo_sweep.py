@@ -156,12 +156,9 @@ def main(argv=None) -> int:
         name += "" if args.kl_estimator == "k3" else f"-{args.kl_estimator}"
         name += "" if args.kl_coef is None else f"-klc{args.kl_coef:g}"
         name += "" if args.kl_target is None else f"-klt{args.kl_target:g}"
-        cfg = dataclasses.replace(
-            base_cfg, dense=reward == "dense", lr=lr, kl_estimator=args.kl_estimator, advantage_norm=norm
-        )
-        for field in ("kl_coef", "kl_target"):
-            if getattr(args, field) is not None:
-                cfg = dataclasses.replace(cfg, **{field: getattr(args, field)})
+        kl = {k: getattr(args, k) for k in ("kl_coef", "kl_target") if getattr(args, k) is not None}
+        cfg = dataclasses.replace(base_cfg, dense=reward == "dense", lr=lr, kl_estimator=args.kl_estimator,
+                                  advantage_norm=norm, **kl)  # fmt: skip
         ckpt = out / name
         done = 0
         while done < iterations and not late():

@@ -10,8 +10,11 @@
 # (sweep.jsonl; logs.tar: the logs, settings and the runs' metrics); KEEP names runs whose last
 # checkpoint comes back too, BRING=1 the base policy and value model (carry them back as
 # carry/ckpt_*.tar, carry/stamps.tar); BENCH_BC=1 times BC with one step per device call against 20
-# (bench/bc_chunk.py); KL=k2 fine-tunes with the k2 KL estimator. Session 30 (H200): BUILD=1
-# BRING=1 BENCH_BC=1 ran the build in 191 s.
+# (bench/bc_chunk.py); KL=k2 fine-tunes with the k2 KL estimator, KLC and KLT set the KL penalty's
+# initial coefficient (0: none) and target. A run in RUNS may name an advantage norm, dense:1e-3:task.
+# Session 30 (H200): BUILD=1 BRING=1 BENCH_BC=1 ran the build in 191 s. Session 31 (H200):
+# RUNS="dense:1e-3:task sparse:1e-3:task dense:1e-3" KL=k2 EPISODES=5000 EVERY=2500 GREEDY=1, then
+# more, from carry/ckpt_*.tar.
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 R=${R:-results/paper}
@@ -40,7 +43,8 @@ left=$(( budget - ($(date +%s) - t0) ))
 if [ -d $R/value ] && [ "$left" -gt "${MIN_LEFT:-200}" ]; then
   timeout "$left" python bench/ppo_sweep.py --bc $R/bc --value $R/value --env "${ENV_SCENES:-D}" \
     --runs ${RUNS:-dense:1e-3} --episodes "${EPISODES:-2000}" --eval-every "${EVERY:-1000}" \
-    --deadline $((left - ${MARGIN:-60})) ${GREEDY:+--greedy} ${KL:+--kl-estimator $KL} --out-dir runs/sweep 2>&1 \
+    --deadline $((left - ${MARGIN:-60})) ${GREEDY:+--greedy} ${KL:+--kl-estimator $KL} \
+    ${KLC:+--kl-coef $KLC} ${KLT:+--kl-target $KLT} --out-dir runs/sweep 2>&1 \
     | tr '\r' '\n' | grep -v '^$' >>"$OUT/sweep.log"
   echo "sweep exit ${PIPESTATUS[0]}"; grep -E "episodes:|done in|Error|error" "$OUT/sweep.log" | tail -n 30
 fi

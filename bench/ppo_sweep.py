@@ -166,15 +166,14 @@ def main(argv=None) -> int:
             if (name, done * cfg.num_envs) in logged:
                 continue
             t0 = time.perf_counter()
-            rows = finetune.train_ppo(
-                env, cfg, mcfg, ids, policy, value, ckpt, done, seed=args.seed, progress=True
-            )
+            finetune.train_ppo(env, cfg, mcfg, ids, policy, value, ckpt, done, seed=args.seed, progress=True)
             train_s = time.perf_counter() - t0
             params, _ = bc.load_policy(ckpt)
-            if not rows:  # trained to `done` before a cut evaluation: its last logged iteration
-                rows = [json.loads((out / f"{name}.metrics.jsonl").read_text().splitlines()[-1])]
+            # iteration `done`'s metrics from the run's log, also when this call trained nothing (an
+            # earlier call reached `done` and was cut before its evaluation)
+            last = json.loads((out / f"{name}.metrics.jsonl").read_text().splitlines()[-1])
             write({"run": name, "reward": reward, "lr": lr, "adv_norm": norm, "episodes": done * cfg.num_envs,
-                   "train_s": round(train_s, 1), "last": rows[-1], "eval": score(params)})  # fmt: skip
+                   "train_s": round(train_s, 1), "last": last, "eval": score(params)})  # fmt: skip
     print(f"done in {time.perf_counter() - T_START:.0f} s -> {log}")
     try:
         from rftf_jax import plots

@@ -193,9 +193,26 @@ def _paper() -> Preset:
     return dataclasses.replace(p, bc=dataclasses.replace(p.bc, layout_mix=0.5))
 
 
+def _paper_tuned() -> Preset:
+    # `paper` with fine-tuning chosen on held-out setups in D (bench/ppo_sweep.py, 27 tasks x 20
+    # episodes with evaluation phrasings, from a rebuilt `paper` base at 35.2-35.9% greedy; H200,
+    # sessions 30-32, docs/results.md). lr 1e-3: at the preset's KL target 3e-4 and 1e-3 stayed within
+    # 2 points of the base and 3e-3 collapsed. No KL penalty: at target 0.01 the adaptive coefficient
+    # held every run at 0.01 nats a step from the base and within 2 points of it up to 10,000
+    # episodes; without it dense rewards reached +11.7 points greedy (+4.3 sampled) at 5,000 episodes,
+    # +14.4 at 7,500. Advantages centred per task (not the paper's): without, greedy rose as much but
+    # sampled actions not at all (-0.7 at 5,000). k2 only keeps the logged KL finite (k3 overflows
+    # this far from the base). 5,000 episodes keep the whole protocol inside one session's device
+    # time; no BC budget runs (they are `paper`'s, and the base is the same).
+    p = _paper()
+    ppo = dataclasses.replace(p.ppo, lr=1e-3, kl_coef=0.0, kl_estimator="k2", advantage_norm="task")
+    return dataclasses.replace(p, ppo=ppo, ppo_episodes=5000, bc_budgets=())
+
+
 PRESETS: dict[str, Callable[[], Preset]] = {
     "tiny": _tiny,
     "paper": _paper,
+    "paper-tuned": _paper_tuned,
     "paper-token": _paper_token,
     "paper-rel": _paper_rel,
     "paper-handles": _paper_handles,

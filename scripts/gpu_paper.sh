@@ -3,6 +3,7 @@
 #   UNTIL=value-check bash scripts/gpu_paper.sh     # part 1: demos, base policies, value model
 #   bash scripts/gpu_paper.sh                       # later parts: fine-tuning and evaluation (continues)
 #   PRESET=paper-rel RES=runs/paper-rel bash scripts/gpu_paper.sh   # another preset, another directory
+#   PRESET=paper-tuned RES=runs/paper-tuned FROM=runs/paper bash scripts/gpu_paper.sh   # paper's base
 # RES under an ignored directory (runs/) survives between calls on a warm machine; a tracked one
 # (results/paper) is overwritten there by this checkout's copy at every call, so resuming it needs
 # carry/ (scripts/paper_carry.sh).
@@ -23,6 +24,15 @@ PRESET=${PRESET:-paper}
 RES=${RES:-results/$PRESET}
 if ls carry/paper_state.tar.part* >/dev/null 2>&1; then
   cat carry/paper_state.tar.part* | tar xf - && echo "restored $(ls $RES/stages | wc -l) stamps"
+fi
+# FROM=runs/paper starts a preset that shares paper's base (paper-tuned) from that run's finished
+# steps: a step's stamp hashes its config and inputs, not the preset's name, so the demos, BC and
+# value steps are skipped. FROM is restored from carry/ckpt_*.tar and carry/stamps.tar (what
+# BRING=1 scripts/gpu_ppo_sweep.sh returns) when missing.
+if [ -n "${FROM:-}" ] && [ ! -d "$RES/stages" ]; then
+  if [ ! -d "$FROM/bc" ]; then for f in carry/ckpt_*.tar carry/stamps.tar; do tar xf "$f"; done; fi
+  mkdir -p "$RES" && cp -r "$FROM/stages" "$FROM/bc" "$FROM/value" "$RES/" \
+    && echo "started $RES from $FROM: $(ls "$RES/stages" | tr '\n' ' ')"
 fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 timeout "${BUDGET:-520}" python train.py --stage all --preset "$PRESET" --out "$RES" ${UNTIL:+--until "$UNTIL"} 2>&1 \

@@ -14,7 +14,10 @@
 # initial coefficient (0: none) and target. A run in RUNS may name an advantage norm, dense:1e-3:task.
 # Session 30 (H200): BUILD=1 BRING=1 BENCH_BC=1 ran the build in 191 s. Session 31 (H200):
 # RUNS="dense:1e-3:task sparse:1e-3:task dense:1e-3" KL=k2 EPISODES=5000 EVERY=2500 GREEDY=1, then
-# more, from carry/ckpt_*.tar.
+# more, from carry/ckpt_*.tar. Session 32 (H200): the same runs with KLC=0, EPISODES 5000, 5000, 7500
+# in three calls. MARGIN must cover one chunk of EVERY episodes and its evaluation: ~110 s once a run
+# is compiled, ~190 s for a new run's first (MARGIN=105 let one start and the timeout cut it; its
+# checkpoint stays on a warm machine and the next call scores it).
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 R=${R:-results/paper}

@@ -160,6 +160,24 @@ def test_presets():
     # paper: paper-handles with BC's layout augmentation (BC only)
     assert paper.bc.layout_mix == 0.5 and dataclasses.replace(paper.bc, layout_mix=0.0) == hnd.bc
     assert dataclasses.replace(paper, bc=hnd.bc) == hnd
+    # paper-tuned: paper but for fine-tuning (bench/ppo_sweep.py's choice) and the BC budget runs, so
+    # its demos, BC and value steps are paper's (the same stamps; scripts/gpu_paper.sh FROM=)
+    tuned = pipeline.get_preset("paper-tuned")
+    assert (tuned.ppo.lr, tuned.ppo.kl_coef, tuned.ppo.advantage_norm, tuned.ppo_episodes) == (
+        1e-3,
+        0,
+        "task",
+        5000,
+    )
+    assert tuned.bc_budgets == () and tuned.ppo.dense and tuned.ppo.kl_estimator == "k2"
+    same = dict(ppo=paper.ppo, ppo_episodes=paper.ppo_episodes, bc_budgets=paper.bc_budgets)
+    assert dataclasses.replace(tuned, **same) == paper
+    assert set(pipeline.step_names(tuned)) == set(pipeline.step_names(paper)) - {
+        "bc-k5",
+        "bc-k20",
+        "tasks-bc-k5-D",
+        "tasks-bc-k20-D",
+    }
 
 
 def test_train_py_offers_every_preset():

@@ -26,13 +26,17 @@ if ls carry/paper_state.tar.part* >/dev/null 2>&1; then
   cat carry/paper_state.tar.part* | tar xf - && echo "restored $(ls $RES/stages | wc -l) stamps"
 fi
 # FROM=runs/paper starts a preset that shares paper's base (paper-tuned) from that run's finished
-# steps: a step's stamp hashes its config and inputs, not the preset's name, so the demos, BC and
-# value steps are skipped. FROM is restored from carry/ckpt_*.tar and carry/stamps.tar (what
-# BRING=1 scripts/gpu_ppo_sweep.sh returns) when missing.
+# steps: a step's stamp hashes its config and inputs, not the preset's name, so the steps of the
+# base (demos, BC, value, the base's evaluations) are skipped; the fine-tuned policies' stamps are
+# left behind (another config: they would stop the run). FROM is restored from carry/ckpt_*.tar and
+# carry/stamps.tar (what BRING=1 scripts/gpu_ppo_sweep.sh returns) when missing.
 if [ -n "${FROM:-}" ] && [ ! -d "$RES/stages" ]; then
   if [ ! -d "$FROM/bc" ]; then for f in carry/ckpt_*.tar carry/stamps.tar; do tar xf "$f"; done; fi
-  mkdir -p "$RES" && cp -r "$FROM/stages" "$FROM/bc" "$FROM/value" "$RES/" \
-    && echo "started $RES from $FROM: $(ls "$RES/stages" | tr '\n' ' ')"
+  mkdir -p "$RES/stages" && cp -r "$FROM/bc" "$FROM/value" "$RES/"
+  for f in "$FROM"/stages/*.json; do
+    case $(basename "$f") in ppo-* | tasks-ppo-* | eval-ppo-*) ;; *) cp "$f" "$RES/stages/" ;; esac
+  done
+  echo "started $RES from $FROM: $(ls "$RES/stages" | tr '\n' ' ')"
 fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 timeout "${BUDGET:-520}" python train.py --stage all --preset "$PRESET" --out "$RES" ${UNTIL:+--until "$UNTIL"} 2>&1 \

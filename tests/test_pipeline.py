@@ -163,21 +163,13 @@ def test_presets():
     # paper-tuned: paper but for fine-tuning (bench/ppo_sweep.py's choice) and the BC budget runs, so
     # its demos, BC and value steps are paper's (the same stamps; scripts/gpu_paper.sh FROM=)
     tuned = pipeline.get_preset("paper-tuned")
-    assert (tuned.ppo.lr, tuned.ppo.kl_coef, tuned.ppo.advantage_norm, tuned.ppo_episodes) == (
-        1e-3,
-        0,
-        "task",
-        5000,
-    )
-    assert tuned.bc_budgets == () and tuned.ppo.dense and tuned.ppo.kl_estimator == "k2"
+    t = tuned.ppo
+    assert (t.lr, t.kl_coef, t.advantage_norm, t.kl_estimator, t.dense) == (1e-3, 0, "task", "k2", True)
+    assert tuned.ppo_episodes == 5000 and tuned.bc_budgets == ()
     same = dict(ppo=paper.ppo, ppo_episodes=paper.ppo_episodes, bc_budgets=paper.bc_budgets)
     assert dataclasses.replace(tuned, **same) == paper
-    assert set(pipeline.step_names(tuned)) == set(pipeline.step_names(paper)) - {
-        "bc-k5",
-        "bc-k20",
-        "tasks-bc-k5-D",
-        "tasks-bc-k20-D",
-    }
+    budget_steps = {"bc-k5", "bc-k20", "tasks-bc-k5-D", "tasks-bc-k20-D"}
+    assert set(pipeline.step_names(tuned)) == set(pipeline.step_names(paper)) - budget_steps
 
 
 def test_train_py_offers_every_preset():

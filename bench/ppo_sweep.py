@@ -19,10 +19,12 @@ evaluator is shared.
 Writes `<out-dir>/sweep.jsonl`, one row per evaluation point as it ends (so a run cut short keeps
 what finished; `<out-dir>/sweep.png` draws them at the end, `plots.sweep_curves`): run, reward, lr,
 episodes, the last iteration's metrics, and per evaluation mode the mean over tasks, per-task rates
-and each episode's success. `--deadline S` stops before a step that
-would start after S seconds from process start. Run again with the same --out-dir, it continues: the
-evaluation points already in sweep.jsonl are skipped (fine-tuning resumes from each run's last
-checkpoint), so a sweep may span several GPU calls on one warm machine, or grow by new --runs.
+and each episode's success. `--deadline S` (seconds from process start) starts a step (a chunk of
+fine-tuning and its evaluation) only when it would end by then if it took as long as the longest step
+so far (`step_fits`; a GPU call's timeout would otherwise cut a step, compile and all). Run again
+with the same --out-dir, it continues: the evaluation points already in sweep.jsonl are skipped
+(fine-tuning resumes from each run's last checkpoint), so a sweep may span several GPU calls on one
+warm machine, or grow by new --runs.
 """
 
 from __future__ import annotations
@@ -49,6 +51,13 @@ def parse_run(text: str) -> tuple[str, float, str]:
             f"a run is REWARD:LR[:NORM] with REWARD dense or sparse, NORM none, batch or task; got {text!r}"
         )
     return reward, float(lr), norm
+
+
+def step_fits(elapsed: float, longest: float, deadline: float | None) -> bool:
+    """Whether a step may start `elapsed` seconds in: one as long as the `longest` so far (0 before the
+    first) must end by `deadline` (None: no limit). The longest is usually a run's first, which
+    compiles, so a later run's first (a new program when its settings differ) is judged by it."""
+    return deadline is None or elapsed + longest <= deadline
 
 
 def main(argv=None) -> int:
@@ -127,8 +136,10 @@ def main(argv=None) -> int:
     if log.exists():
         logged = {(r["run"], r["episodes"]) for r in map(json.loads, log.read_text().splitlines())}
 
+    longest = 0.0  # the longest step of this call so far, in seconds
+
     def late() -> bool:
-        return args.deadline is not None and time.perf_counter() - T_START > args.deadline
+        return not step_fits(time.perf_counter() - T_START, longest, args.deadline)
 
     def score(params) -> dict:
         res = {}
@@ -174,6 +185,7 @@ def main(argv=None) -> int:
             last = json.loads((out / f"{name}.metrics.jsonl").read_text().splitlines()[-1])
             write({"run": name, "reward": reward, "lr": lr, "adv_norm": norm, "episodes": done * cfg.num_envs,
                    "train_s": round(train_s, 1), "last": last, "eval": score(params)})  # fmt: skip
+            longest = max(longest, time.perf_counter() - t0)
     print(f"done in {time.perf_counter() - T_START:.0f} s -> {log}")
     try:
         from rftf_jax import plots

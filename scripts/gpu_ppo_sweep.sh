@@ -15,9 +15,10 @@
 # Session 30 (H200): BUILD=1 BRING=1 BENCH_BC=1 ran the build in 191 s. Session 31 (H200):
 # RUNS="dense:1e-3:task sparse:1e-3:task dense:1e-3" KL=k2 EPISODES=5000 EVERY=2500 GREEDY=1, then
 # more, from carry/ckpt_*.tar. Session 32 (H200): the same runs with KLC=0, EPISODES 5000, 5000, 7500
-# in three calls. MARGIN must cover one chunk of EVERY episodes and its evaluation: ~110 s once a run
-# is compiled, ~190 s for a new run's first (MARGIN=105 let one start and the timeout cut it; its
-# checkpoint stays on a warm machine and the next call scores it).
+# in three calls; there a new run's first chunk (~150 s with its compile) started inside MARGIN=105 and
+# the timeout cut its evaluation (the next call scored the checkpoint). Since then ppo_sweep starts a
+# chunk only when one as long as the call's longest so far still ends by its deadline, and MARGIN
+# (default 60) covers only what runs after the sweep.
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 R=${R:-results/paper}

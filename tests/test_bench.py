@@ -364,6 +364,17 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     redone = json.loads(log.read_text().splitlines()[-1])
     assert (redone["episodes"], redone["last"]["iteration"]) == (4, 2)
     assert redone["eval"]["sample"]["success"] == nokl[-1]["eval"]["sample"]["success"]
+    # past the deadline no step starts (`step_fits` by hand below)
+    assert ppo_sweep.main([*argv, "--deadline", "0", "--runs", "dense:1e-2"]) == 0
+    assert log.read_text().splitlines()[-1] == json.dumps(redone)
+
+
+def test_ppo_sweep_starts_a_step_only_when_one_as_long_as_the_longest_fits():
+    import ppo_sweep
+
+    assert ppo_sweep.step_fits(1e9, 1e9, None)
+    assert ppo_sweep.step_fits(300.0, 150.0, 450.0) and not ppo_sweep.step_fits(300.5, 150.0, 450.0)
+    assert ppo_sweep.step_fits(449.0, 0.0, 450.0) and not ppo_sweep.step_fits(451.0, 0.0, 450.0)
 
 
 def test_bc_chunk_times_each_chunk_size(tmp_path):

@@ -86,7 +86,7 @@ def main(argv=None) -> int:
 
     import jax
 
-    from rftf_jax import bc, evaluate, finetune, jaxcache, pipeline, value_train
+    from rftf_jax import bc, checkpoint, evaluate, finetune, jaxcache, pipeline, value_train
     from rftf_jax.envs import PlaytableEnv, layouts, make_env
 
     jaxcache.enable()
@@ -182,7 +182,7 @@ def main(argv=None) -> int:
             params, _ = bc.load_policy(ckpt)
             # iteration `done`'s metrics from the run's log, also when this call trained nothing (an
             # earlier call reached `done` and was cut before its evaluation)
-            last = json.loads((out / f"{name}.metrics.jsonl").read_text().splitlines()[-1])
+            last = json.loads(checkpoint.run_log(ckpt).read_text().splitlines()[-1])
             write({"run": name, "reward": reward, "lr": lr, "adv_norm": norm, "episodes": done * cfg.num_envs,
                    "train_s": round(train_s, 1), "last": last, "eval": score(params)})  # fmt: skip
             longest = max(longest, time.perf_counter() - t0)

@@ -64,7 +64,18 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from rftf_jax import bc, data, demos, evaluate, finetune, jaxcache, models, pipeline, value_train
+    from rftf_jax import (
+        bc,
+        checkpoint,
+        data,
+        demos,
+        evaluate,
+        finetune,
+        jaxcache,
+        models,
+        pipeline,
+        value_train,
+    )
     from rftf_jax.envs import PlaytableEnv, layouts, make_env
     from rftf_jax.tasks import symbolic
 
@@ -158,13 +169,13 @@ def main(argv=None) -> int:
         names = ["base"] + sorted(f.stem[len("eval_") :] for f in out.glob("eval_ppo-*.json"))
         rows = {n: json.loads(eval_path(n).read_text()) for n in names if eval_path(n).exists()}
         base = rows.get("base")
-        value_log = out / "value.metrics.jsonl"
+        value_log = checkpoint.run_log(out / "value")
         value_epochs = []
         if value_log.exists():
             value_epochs = [json.loads(x) for x in value_log.read_text().splitlines()]
         finetune_logs = {}
         for name in names[1:]:
-            log = out / f"{name}.metrics.jsonl"
+            log = checkpoint.run_log(out / name)
             if log.exists():
                 finetune_logs[name] = [json.loads(x) for x in log.read_text().splitlines()]
         result = {

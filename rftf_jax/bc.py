@@ -239,7 +239,7 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True, chunk: in
     # committed, as the step returns them: else the step compiles twice (`parallel.replicate`)
     params, opt_state = parallel.replicate((state.params, state.opt_state), None)
     metrics = {}
-    log = out_dir.parent / f"{out_dir.name}.metrics.jsonl"
+    log = checkpoint.run_log(out_dir)
     checkpoint.trim_log(log, "step", start)
 
     def batch_at(step: int) -> dict:

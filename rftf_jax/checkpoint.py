@@ -125,6 +125,12 @@ def write_json(path: str | os.PathLike, obj) -> None:
     _write_text_atomic(path, json.dumps(obj, indent=2, default=str) + "\n")
 
 
+def run_log(out_dir: str | os.PathLike, kind: str = "metrics") -> Path:
+    """A run's JSON-lines log beside its checkpoint directory: `<out_dir>.<kind>.jsonl`."""
+    out_dir = Path(out_dir)
+    return out_dir.parent / f"{out_dir.name}.{kind}.jsonl"
+
+
 def append_log(path: str | os.PathLike, row: dict) -> None:
     """Appends one JSON row to a run's log (`<run>.metrics.jsonl` and the like)."""
     with open(path, "a", encoding="utf-8") as f:

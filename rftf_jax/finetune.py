@@ -355,7 +355,7 @@ def train_ppo(
     rows = []
     t0 = time.perf_counter()
     start = int(state.iteration)
-    log = out_dir.parent / f"{out_dir.name}.metrics.jsonl"
+    log = checkpoint.run_log(out_dir)
     if parallel.is_main_process():
         checkpoint.trim_log(log, "iteration", start)
     for it in range(start, iterations):

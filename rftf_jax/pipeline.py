@@ -878,9 +878,9 @@ def _value_examples(params, ds, scorer, n: int) -> list[dict]:
 def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall, device, backend) -> dict:
     curves = {}
     for n, path in ppo_paths.items():
-        rows = _read_jsonl(path.parent / f"{path.name}.metrics.jsonl")
+        rows = _read_jsonl(checkpoint.run_log(path))
         curves[n] = [{k: row[k] for k in ("episodes", "success_rate", "kl", "mean_reward")} for row in rows]
-    value_rows = _read_jsonl(root / "value.metrics.jsonl")
+    value_rows = _read_jsonl(checkpoint.run_log(root / "value"))
     demos_res = {k: r.results[k] for k in ("demos-ABC", "demos-D") if k in r.results}
     return {
         "preset": name,

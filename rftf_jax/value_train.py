@@ -197,7 +197,7 @@ def train_value(
     )
     # committed, as the step returns them: else the step compiles twice (`parallel.replicate`)
     params, opt_state = parallel.replicate((state.params, state.opt_state), None)
-    train_log, val_log = (out_dir.parent / f"{out_dir.name}.{k}.jsonl" for k in ("train", "metrics"))
+    train_log, val_log = checkpoint.run_log(out_dir, "train"), checkpoint.run_log(out_dir)
     for log in (train_log, val_log):
         checkpoint.trim_log(log, "step", start)
     for step in range(start, total):

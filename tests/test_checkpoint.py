@@ -207,3 +207,8 @@ def test_trim_log_keeps_rows_up_to_the_restored_step(tmp_path):
     assert [r["step"] for r in map(json.loads, log.read_text().splitlines())] == [10, 20]
     checkpoint.trim_log(log, "step", 0)
     assert log.read_text() == ""
+
+
+def test_a_runs_logs_sit_beside_its_checkpoint_directory():
+    assert checkpoint.run_log("runs/ppo/D-dense") == pathlib.Path("runs/ppo/D-dense.metrics.jsonl")
+    assert checkpoint.run_log(pathlib.Path("out/value"), "train") == pathlib.Path("out/value.train.jsonl")

@@ -162,12 +162,13 @@ def main(argv=None) -> int:
 
     if ("base", 0) not in logged:
         write({"run": "base", "reward": None, "lr": 0.0, "episodes": 0, "eval": score(policy)})
+    # the KL settings are every run's: one name suffix and one set of overrides
+    suffix = "" if args.kl_estimator == "k3" else f"-{args.kl_estimator}"
+    suffix += "" if args.kl_coef is None else f"-klc{args.kl_coef:g}"
+    suffix += "" if args.kl_target is None else f"-klt{args.kl_target:g}"
+    kl = {k: getattr(args, k) for k in ("kl_coef", "kl_target") if getattr(args, k) is not None}
     for reward, lr, norm in args.runs:
-        name = f"{reward}-lr{lr:g}" + ("" if norm == "none" else f"-norm{norm}")
-        name += "" if args.kl_estimator == "k3" else f"-{args.kl_estimator}"
-        name += "" if args.kl_coef is None else f"-klc{args.kl_coef:g}"
-        name += "" if args.kl_target is None else f"-klt{args.kl_target:g}"
-        kl = {k: getattr(args, k) for k in ("kl_coef", "kl_target") if getattr(args, k) is not None}
+        name = f"{reward}-lr{lr:g}" + ("" if norm == "none" else f"-norm{norm}") + suffix
         cfg = dataclasses.replace(base_cfg, dense=reward == "dense", lr=lr, kl_estimator=args.kl_estimator,
                                   advantage_norm=norm, **kl)  # fmt: skip
         ckpt = out / name

@@ -28,10 +28,15 @@ fi
 # FROM=runs/paper starts a preset that shares paper's base (paper-tuned) from that run's finished
 # steps: a step's stamp hashes its config and inputs, not the preset's name, so the steps of the
 # base (demos, BC, value, the base's evaluations) are skipped; the fine-tuned policies' stamps are
-# left behind (another config: they would stop the run). FROM is restored from carry/ckpt_*.tar and
-# carry/stamps.tar (what BRING=1 scripts/gpu_ppo_sweep.sh returns) when missing.
+# left behind (another config: they would stop the run). A missing FROM is restored from
+# carry/ckpt_*.tar and carry/stamps.tar (what BRING=1 scripts/gpu_ppo_sweep.sh returns), which hold
+# the directory they were packed from (runs/paper so far): FROM must name it.
 if [ -n "${FROM:-}" ] && [ ! -d "$RES/stages" ]; then
   if [ ! -d "$FROM/bc" ]; then for f in carry/ckpt_*.tar carry/stamps.tar; do tar xf "$f"; done; fi
+  if [ ! -d "$FROM/bc" ] || [ ! -d "$FROM/value" ] || [ ! -d "$FROM/stages" ]; then
+    echo "FROM=$FROM has no bc/, value/ and stages/ (carry/ckpt_bc.tar holds $(tar tf carry/ckpt_bc.tar 2>/dev/null | head -n 1))"
+    exit 2
+  fi
   mkdir -p "$RES/stages" && cp -r "$FROM/bc" "$FROM/value" "$RES/"
   for f in "$FROM"/stages/*.json; do
     case $(basename "$f") in ppo-* | tasks-ppo-* | eval-ppo-*) ;; *) cp "$f" "$RES/stages/" ;; esac

@@ -302,6 +302,7 @@ class Runner:
         self.hashes: dict[str, str] = {}
         self.results: dict[str, Any] = {}
         self.wall: dict[str, float] = {}
+        self.devices: dict[str, str] = {}  # the machine each step ran on (a copied stamp keeps its own)
         self.skipped: list[str] = []
         self.pending: dict[str, tuple[Any, tuple[str, ...]]] = {}
 
@@ -335,6 +336,7 @@ class Runner:
                 print(f"[{name}] done before with this config ({stamp}); skipping", flush=True)
             self.hashes[name], self.results[name] = h, saved["result"]
             self.wall[name] = saved["wall_s"]
+            self.devices[name] = saved.get("device", "not recorded")
             self.skipped.append(name)
             if name == self.until:
                 raise _Stop(name)
@@ -352,6 +354,7 @@ class Runner:
         if self.progress:
             print(f"[{name}] finished in {wall:.0f} s", flush=True)
         self.hashes[name], self.results[name], self.wall[name] = h, result, wall
+        self.devices[name] = _device()
         if name == self.until:
             raise _Stop(name)
         return result
@@ -375,6 +378,7 @@ class Runner:
             self._check_peers(name)
             time.sleep(self.POLL_S)
         self.hashes[name], self.results[name], self.wall[name] = h, saved["result"], saved["wall_s"]
+        self.devices[name] = saved.get("device", "not recorded")
         before = stamp.stat().st_mtime < self.t_start
         if before:
             self.skipped.append(name)
@@ -429,18 +433,17 @@ def step_names(preset: Preset) -> list[str]:
     """The protocol's steps in the order they run (the names of `stages/<step>.json` and of --until).
 
     The steps that read the datasets come first (demonstrations, BC, the value model): a run split
-    over several GPU calls carries checkpoints between them, not the datasets. Then the single-task
-    evaluations and fine-tuning (the base's room to improve, RFTF against the sparse ablation), and
-    the CALVIN chains last, the costliest at the paper's size."""
+    over several GPU calls carries checkpoints between them, not the datasets. Then fine-tuning (RFTF
+    and the sparse ablation, in ABC and D), the CALVIN chains of the base and the fine-tuned policies
+    (the paper's tables), and last the single-task evaluations (per-task diagnostics), so that a run
+    cut short by its device time has the tables first."""
     names = ["demos-ABC", "demos-D", "bc"] + [f"bc-k{k}" for k in preset.bc_budgets]
     names += ["value", "value-check"]
+    ppo = [f"ppo-{s}-{r}" for s, r in PPO_RUNS]
+    names += ppo + ["eval-base"] + [f"eval-{n}" for n in ppo]
     if preset.task_episodes:
         names += ["tasks-bc-all-D", "tasks-bc-all-ABC"] + [f"tasks-bc-k{k}-D" for k in preset.bc_budgets]
-    ppo = [f"ppo-{s}-{r}" for s, r in PPO_RUNS]
-    names += ppo
-    if preset.task_episodes:
         names += [f"tasks-{n}-D" for n in ppo]
-    names += ["eval-base"] + [f"eval-{n}" for n in ppo]
     return names
 
 
@@ -674,14 +677,6 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         }
         return r.step(name, cfg, fn, deps=deps)
 
-    tasks = {}
-    if preset.task_episodes:
-        for label, path in [("all", bc_path)] + [(f"k{k}", p) for k, p in budget_paths.items()]:
-            dep = "bc" if label == "all" else f"bc-{label}"
-            tasks[f"bc-{label}-D"] = single_task(f"tasks-bc-{label}-D", path, EVAL_SCENE, "eval", (dep,))
-            if label == "all":
-                tasks["bc-all-ABC"] = single_task("tasks-bc-all-ABC", path, TRAIN_SCENES, "train", (dep,))
-
     # -- evaluation in D -------------------------------------------------------------------------------
     setups = evaluate.eval_setups(preset.eval_sequences, EVAL_SCENE)
     evals = {}
@@ -762,13 +757,21 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         )
         ppo_paths[name] = path
 
-    if preset.task_episodes:
-        for name, path in ppo_paths.items():
-            tasks[f"{name}-D"] = single_task(f"tasks-{name}-D", path, EVAL_SCENE, "eval", (name,))
-    # the CALVIN chains last: at the paper's size (3 x 1000 chains a policy) they cost the most
+    # The CALVIN chains (the paper's tables) before the single-task evaluations (diagnostics): a GPU
+    # run cut short by its device time has the tables first.
     chain_step("base", bc_path, "bc")
     for name, path in ppo_paths.items():
         chain_step(name, path, name)
+
+    tasks = {}
+    if preset.task_episodes:
+        for label, path in [("all", bc_path)] + [(f"k{k}", p) for k, p in budget_paths.items()]:
+            dep = "bc" if label == "all" else f"bc-{label}"
+            tasks[f"bc-{label}-D"] = single_task(f"tasks-bc-{label}-D", path, EVAL_SCENE, "eval", (dep,))
+            if label == "all":
+                tasks["bc-all-ABC"] = single_task("tasks-bc-all-ABC", path, TRAIN_SCENES, "train", (dep,))
+        for name, path in ppo_paths.items():
+            tasks[f"{name}-D"] = single_task(f"tasks-{name}-D", path, EVAL_SCENE, "eval", (name,))
 
     if r.worker > 0:  # worker 0 writes the summary
         return {"worker": r.worker, "wall_s": r.wall}
@@ -818,6 +821,7 @@ def report(out: str | os.PathLike, progress: bool = True) -> dict:
     r = types.SimpleNamespace(
         results={n: st["result"] for n, st in stamps.items()},
         wall={n: st["wall_s"] for n, st in stamps.items()},
+        devices={n: st.get("device", "not recorded") for n, st in stamps.items()},
         skipped=[],
     )
     ppo_paths = {f"ppo-{a}-{b}": root / "ppo" / f"{a}-{b}" for a, b in PPO_RUNS}
@@ -888,6 +892,7 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
         "backend": backend,
         "wall_s_total": round(wall, 1),
         "wall_s": r.wall,
+        "step_devices": {k: r.devices[k] for k in r.wall if k in r.devices},
         "skipped": r.skipped,
         "demos": {
             k: {f: v.get(f) for f in ("episodes", "steps", "expert_success", "impl")}
@@ -960,12 +965,15 @@ def render_markdown(s: dict) -> str:
         "",
         "## Value model",
         "",
-        "| epoch | val ordering accuracy (ABC) | val Spearman |",
-        "|---|---|---|",
     ]
-    lines += [
-        f"| {e['epoch']} | {e['ordering_accuracy']:.3f} | {e['spearman']:.3f} |" for e in s["value"]["epochs"]
-    ]
+    if s["value"]["epochs"]:
+        lines += ["| epoch | val ordering accuracy (ABC) | val Spearman |", "|---|---|---|"]
+        lines += [
+            f"| {e['epoch']} | {e['ordering_accuracy']:.3f} | {e['spearman']:.3f} |"
+            for e in s["value"]["epochs"]
+        ]
+    else:  # a run started from another's value model (FROM=) without its training log
+        lines.append("No per-epoch log (value.metrics.jsonl) in this run's directory.")
     chk = s["value"]["check"]
     if chk:
         lines += [
@@ -1010,6 +1018,12 @@ def render_markdown(s: dict) -> str:
         )
     if s.get("figures"):
         lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in s["figures"]]
-    lines += ["", "## Wall-clock per step (s)", "", "| step | wall (s) |", "|---|---|"]
-    lines += [f"| {k} | {v} |" for k, v in s["wall_s"].items()]
+    lines += ["", "## Wall-clock per step (s)", ""]
+    devices = s.get("step_devices", {})
+    if len(set(devices.values())) > 1:  # a run continued from another's steps (FROM=) or machine
+        lines += ["| step | wall (s) | device |", "|---|---|---|"]
+        lines += [f"| {k} | {v} | {devices.get(k, 'not recorded')} |" for k, v in s["wall_s"].items()]
+    else:
+        lines += ["| step | wall (s) |", "|---|---|"]
+        lines += [f"| {k} | {v} |" for k, v in s["wall_s"].items()]
     return "\n".join(lines) + "\n"

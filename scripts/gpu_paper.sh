@@ -38,6 +38,8 @@ if [ -n "${FROM:-}" ] && [ ! -d "$RES/stages" ]; then
     exit 2
   fi
   mkdir -p "$RES/stages" && cp -r "$FROM/bc" "$FROM/value" "$RES/"
+  # the base's training logs (the summary's value-model curve); stamps.tar before session 33 lacks them
+  for f in "$FROM"/bc.*.jsonl "$FROM"/value.*.jsonl; do [ -f "$f" ] && cp "$f" "$RES/"; done
   for f in "$FROM"/stages/*.json; do
     case $(basename "$f") in ppo-* | tasks-ppo-* | eval-ppo-*) ;; *) cp "$f" "$RES/stages/" ;; esac
   done

@@ -66,6 +66,6 @@ if [ -n "${BRING:-}" ]; then
     last=$(ls -d $R/$k/[0-9]* 2>/dev/null | sort -V | tail -n 1)
     [ -n "$last" ] && tar cf "$OUT/ckpt_$k.tar" "$last" "$R/$k/config.json"
   done
-  tar cf "$OUT/stamps.tar" $R/stages $R/*.json 2>/dev/null
+  tar cf "$OUT/stamps.tar" $R/stages $R/*.json $R/*.jsonl 2>/dev/null  # the logs: the summary's value curve
 fi
 ls -la "$OUT"

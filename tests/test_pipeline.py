@@ -270,11 +270,22 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     (out / "stages" / "eval-ppo-D-dense.json").unlink()
     (out / "stages" / "tasks-ppo-D-sparse-D.json").unlink()
     part = pipeline.report(out, progress=False)
-    assert part["missing"] == ["tasks-ppo-D-sparse-D", "eval-ppo-D-dense"]
+    assert part["missing"] == ["eval-ppo-D-dense", "tasks-ppo-D-sparse-D"]  # in step order
     assert part["eval"]["policies"] == {k: v for k, v in s["eval"]["policies"].items() if k != "ppo-D-dense"}
     assert part["single_task"] == {k: v for k, v in s["single_task"].items() if k != "ppo-D-sparse-D"}
     assert part["device"] == "cpu" and json.loads((out / "summary.json").read_text())["missing"]
     md = (out / "summary.md").read_text()
     assert "2 steps not run yet" in md and "| D, RFTF | not run |" in md
+    assert "| device |" not in md  # one machine: no device column
+    # a run continued from another machine's steps names each step's device
+    stamp = out / "stages" / "bc.json"
+    stamp.write_text(json.dumps(json.loads(stamp.read_text()) | {"device": "NVIDIA H200"}))
+    mixed = pipeline.report(out, progress=False)
+    assert mixed["step_devices"]["bc"] == "NVIDIA H200" and mixed["step_devices"]["value"] == "cpu"
+    assert f"| bc | {s['wall_s']['bc']} | NVIDIA H200 |" in (out / "summary.md").read_text()
+    assert "| epoch | val ordering accuracy" in (out / "summary.md").read_text()
+    (out / "value.metrics.jsonl").unlink()  # a run started from another's value model (FROM=)
+    assert not pipeline.report(out, progress=False)["value"]["epochs"]
+    assert "No per-epoch log" in (out / "summary.md").read_text()
     with pytest.raises(FileNotFoundError, match="no run under"):
         pipeline.report(tmp_path / "nothing", progress=False)

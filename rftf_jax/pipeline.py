@@ -665,7 +665,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             out = evaluate.single_task_success(
                 chain_eval, params, jax.random.PRNGKey(seed + 18), setups, pad_to=n_eval, progress=progress
             )
-            del out["success"]
+            out["success"] = [int(x) for x in out["success"]]  # per episode: paired comparisons
             return out | {"scenes": scenes, "phrasings": split, "wall_s": round(time.perf_counter() - t0, 1)}
 
         cfg = {
@@ -715,7 +715,9 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
                 part = slice(r_ * preset.eval_sequences, (r_ + 1) * preset.eval_sequences)
                 res = evaluate.summarize(done[part], np.asarray(setups[2]))
                 per_seed.append(res | {"seed": s, "diverged": int(diverged[part].sum())})
-            return {"per_seed": per_seed, "wall_s": wall, **_mean_std(per_seed)}
+            # per chain, seeds in turn: every policy runs the same chains, so differences pair
+            lengths = done[: reps * preset.eval_sequences].astype(int).tolist()
+            return {"per_seed": per_seed, "wall_s": wall, "chain_lengths": lengths, **_mean_std(per_seed)}
 
         cfg = {
             "sequences": preset.eval_sequences,
@@ -906,10 +908,53 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
             "sequences": preset.eval_sequences,
             "seeds": list(preset.eval_seeds),
             "max_steps": preset.eval_max_steps,
-            "policies": evals,
+            "policies": {k: _without(v, "chain_lengths") for k, v in evals.items()},
         },
-        "single_task": tasks,
+        "single_task": {k: _without(v, "success") for k, v in tasks.items()},
+        "paired": {
+            "avg_len": _paired({k: (v or {}).get("chain_lengths") for k, v in evals.items()}),
+            "single_task_D": _paired(
+                {
+                    ("base" if k == "bc-all-D" else k.removesuffix("-D")): (v or {}).get("success")
+                    for k, v in tasks.items()
+                    if k.endswith("-D")
+                }
+            ),
+        },
     }
+
+
+def _without(res: dict | None, key: str) -> dict | None:
+    return None if res is None else {k: v for k, v in res.items() if k != key}
+
+
+def comparisons() -> list[tuple[str, str]]:
+    """The pairs the paper's claims compare: each fine-tuned policy against the base, dense against
+    sparse in each setting (Table 3), adaptation in D against generalisation in ABC (Table 2)."""
+    runs = [f"ppo-{s}-{r}" for s, r in PPO_RUNS]
+    return (
+        [(n, "base") for n in runs]
+        + [(f"ppo-{s}-dense", f"ppo-{s}-sparse") for s in ("ABC", "D")]
+        + [(f"ppo-D-{r}", f"ppo-ABC-{r}") for r in ("dense", "sparse")]
+    )
+
+
+def _paired(items: dict[str, list | None]) -> dict:
+    """Mean and standard error of the per-item differences a - b for each of `comparisons()` whose
+    two policies were scored on the same items (chains or episodes, [N] each); stamps made before
+    the per-item lists were kept have none and give no entry."""
+    out = {}
+    for a, b in comparisons():
+        xa, xb = items.get(a), items.get(b)
+        if xa is None or xb is None or len(xa) != len(xb) or len(xa) < 2:
+            continue
+        d = np.asarray(xa, float) - np.asarray(xb, float)
+        out[f"{a} - {b}"] = {
+            "mean": float(d.mean()),
+            "se": float(d.std(ddof=1) / np.sqrt(d.size)),
+            "n": int(d.size),
+        }
+    return out
 
 
 def _row(label: str, res: dict | None) -> str:
@@ -963,9 +1008,26 @@ def render_markdown(s: dict) -> str:
         _row("D, sparse", ev.get("ppo-D-sparse")),
         _row("D, RFTF", ev.get("ppo-D-dense")),
         "",
-        "## Value model",
-        "",
     ]
+    paired = s.get("paired", {})
+    if paired.get("avg_len") or paired.get("single_task_D"):
+        cell = lambda r: f"{r['mean']:+.3f} ± {r['se']:.3f} ({r['n']})" if r else "not run"  # noqa: E731
+        lines += [
+            "## Paired differences",
+            "",
+            "Each pair of policies ran the same chains (and the same single-task episodes): mean ± standard",
+            "error of the per-chain (per-episode) difference, and how many; one training run each.",
+            "",
+            "| comparison | Avg. Len. | single-task success in D |",
+            "|---|---|---|",
+        ]
+        for a, b in comparisons():
+            k = f"{a} - {b}"
+            lines.append(
+                f"| {k} | {cell(paired['avg_len'].get(k))} | {cell(paired['single_task_D'].get(k))} |"
+            )
+        lines.append("")
+    lines += ["## Value model", ""]
     if s["value"]["epochs"]:
         lines += ["| epoch | val ordering accuracy (ABC) | val Spearman |", "|---|---|---|"]
         lines += [

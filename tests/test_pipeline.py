@@ -257,6 +257,19 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     assert set(s["single_task"]) >= {"bc-all-D", "bc-all-ABC", "bc-k1-D", "ppo-D-dense-D"}
     assert s["single_task"]["bc-all-D"]["episodes"] == pipeline._num_startable()
     assert s["finetune"]["curves"]["ppo-D-sparse"][0]["episodes"] == 2
+    # the paired differences: every comparison, on the same 2 x 2 chains and the same episodes
+    ev, tasks = s["eval"]["policies"], s["single_task"]
+    assert set(s["paired"]["avg_len"]) == {f"{a} - {b}" for a, b in pipeline.comparisons()}
+    for a, b in pipeline.comparisons():
+        d = s["paired"]["avg_len"][f"{a} - {b}"]
+        assert d["n"] == 4 and d["mean"] == pytest.approx(ev[a]["avg_len"]["mean"] - ev[b]["avg_len"]["mean"])
+    d = s["paired"]["single_task_D"]["ppo-D-dense - base"]
+    success = {k: json.loads((out / "stages" / f"tasks-{k}.json").read_text())["result"]["success"]
+               for k in ("ppo-D-dense-D", "bc-all-D")}  # fmt: skip
+    assert d["n"] == len(success["bc-all-D"]) == pipeline._num_startable()
+    assert d["mean"] == pytest.approx(np.mean(success["ppo-D-dense-D"]) - np.mean(success["bc-all-D"]))
+    assert "chain_lengths" not in ev["base"] and "success" not in tasks["bc-all-D"]  # in the stamps only
+    assert "## Paired differences" in (out / "summary.md").read_text()
     assert "D" in s["value"]["check"] and (out / "summary.md").read_text().startswith("# RFTF protocol")
     again = pipeline.run("micro", out=out, preset=micro_preset(), progress=False)
     assert set(again["skipped"]) == set(s["wall_s"]) and again["eval"] == s["eval"]
@@ -265,8 +278,6 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     with pytest.raises(ValueError, match="unknown step"):
         pipeline.run("micro", out=out, preset=micro_preset(), progress=False, until="valu")
     # a report of a run cut short: the finished steps' numbers as the full summary has them
-    import json
-
     (out / "stages" / "eval-ppo-D-dense.json").unlink()
     (out / "stages" / "tasks-ppo-D-sparse-D.json").unlink()
     part = pipeline.report(out, progress=False)

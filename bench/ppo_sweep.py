@@ -24,7 +24,9 @@ fine-tuning and its evaluation) only when it would end by then if it took as lon
 so far (`step_fits`; a GPU call's timeout would otherwise cut a step, compile and all). Run again
 with the same --out-dir, it continues: the evaluation points already in sweep.jsonl are skipped
 (fine-tuning resumes from each run's last checkpoint), so a sweep may span several GPU calls on one
-warm machine, or grow by new --runs.
+warm machine, or grow by new --runs. `--train-seeds 0 1 2` repeats every run with each fine-tuning seed on the
+same evaluation setups: the spread between training runs, against which the paired differences
+between rewards can be read.
 """
 
 from __future__ import annotations
@@ -79,7 +81,12 @@ def main(argv=None) -> int:
                    help="the adaptive KL target for every run (runs named ...-klt0.1)")  # fmt: skip
     p.add_argument("--smoke", action="store_true", help="2 envs x 3 steps, 3-step evaluations (tests)")
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--seed", type=int, default=0, help="the evaluation setups' seed, and the runs' by default"
+    )
+    p.add_argument("--train-seeds", type=int, nargs="+", default=None,
+                   help="fine-tune every run with each of these seeds (default: --seed), scored on --seed's "
+                        "setups; a run of another seed than --seed is named ...-seedS")  # fmt: skip
     p.add_argument("--deadline", type=float, default=None, help="seconds from start; later steps skipped")
     p.add_argument("--out-dir", required=True)
     args = p.parse_args(argv)
@@ -167,8 +174,10 @@ def main(argv=None) -> int:
     suffix += "" if args.kl_coef is None else f"-klc{args.kl_coef:g}"
     suffix += "" if args.kl_target is None else f"-klt{args.kl_target:g}"
     kl = {k: getattr(args, k) for k in ("kl_coef", "kl_target") if getattr(args, k) is not None}
-    for reward, lr, norm in args.runs:
+    train_seeds = args.train_seeds or [args.seed]
+    for (reward, lr, norm), train_seed in ((r, t) for r in args.runs for t in train_seeds):
         name = f"{reward}-lr{lr:g}" + ("" if norm == "none" else f"-norm{norm}") + suffix
+        name += "" if train_seed == args.seed else f"-seed{train_seed}"
         cfg = dataclasses.replace(base_cfg, dense=reward == "dense", lr=lr, kl_estimator=args.kl_estimator,
                                   advantage_norm=norm, **kl)  # fmt: skip
         ckpt = out / name
@@ -178,14 +187,15 @@ def main(argv=None) -> int:
             if (name, done * cfg.num_envs) in logged:
                 continue
             t0 = time.perf_counter()
-            finetune.train_ppo(env, cfg, mcfg, ids, policy, value, ckpt, done, seed=args.seed, progress=True)
+            finetune.train_ppo(env, cfg, mcfg, ids, policy, value, ckpt, done, seed=train_seed, progress=True)
             train_s = time.perf_counter() - t0
             params, _ = bc.load_policy(ckpt)
             # iteration `done`'s metrics from the run's log, also when this call trained nothing (an
             # earlier call reached `done` and was cut before its evaluation)
             last = json.loads(checkpoint.run_log(ckpt).read_text().splitlines()[-1])
-            write({"run": name, "reward": reward, "lr": lr, "adv_norm": norm, "episodes": done * cfg.num_envs,
-                   "train_s": round(train_s, 1), "last": last, "eval": score(params)})  # fmt: skip
+            write({"run": name, "reward": reward, "lr": lr, "adv_norm": norm, "train_seed": train_seed,
+                   "episodes": done * cfg.num_envs, "train_s": round(train_s, 1), "last": last,
+                   "eval": score(params)})  # fmt: skip
             longest = max(longest, time.perf_counter() - t0)
     print(f"done in {time.perf_counter() - T_START:.0f} s -> {log}")
     try:

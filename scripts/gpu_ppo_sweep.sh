@@ -11,7 +11,8 @@
 # checkpoint comes back too, BRING=1 the base policy and value model (carry them back as
 # carry/ckpt_*.tar, carry/stamps.tar); BENCH_BC=1 times BC with one step per device call against 20
 # (bench/bc_chunk.py); KL=k2 fine-tunes with the k2 KL estimator, KLC and KLT set the KL penalty's
-# initial coefficient (0: none) and target. A run in RUNS may name an advantage norm, dense:1e-3:task.
+# initial coefficient (0: none) and target. A run in RUNS may name an advantage norm, dense:1e-3:task;
+# SEEDS="0 1 2" fine-tunes each run with each of these seeds (evaluation setups unchanged).
 # Session 30 (H200): BUILD=1 BRING=1 BENCH_BC=1 ran the build in 191 s. Session 31 (H200):
 # RUNS="dense:1e-3:task sparse:1e-3:task dense:1e-3" KL=k2 EPISODES=5000 EVERY=2500 GREEDY=1, then
 # more, from carry/ckpt_*.tar. Session 32 (H200): the same runs with KLC=0, EPISODES 5000, 5000, 7500
@@ -48,7 +49,7 @@ if [ -d $R/value ] && [ "$left" -gt "${MIN_LEFT:-200}" ]; then
   timeout "$left" python bench/ppo_sweep.py --bc $R/bc --value $R/value --env "${ENV_SCENES:-D}" \
     --runs ${RUNS:-dense:1e-3} --episodes "${EPISODES:-2000}" --eval-every "${EVERY:-1000}" \
     --deadline $((left - ${MARGIN:-60})) ${GREEDY:+--greedy} ${KL:+--kl-estimator $KL} \
-    ${KLC:+--kl-coef $KLC} ${KLT:+--kl-target $KLT} --out-dir runs/sweep 2>&1 \
+    ${KLC:+--kl-coef $KLC} ${KLT:+--kl-target $KLT} ${SEEDS:+--train-seeds $SEEDS} --out-dir runs/sweep 2>&1 \
     | tr '\r' '\n' | grep -v '^$' >>"$OUT/sweep.log"
   echo "sweep exit ${PIPESTATUS[0]}"; grep -E "episodes:|done in|Error|error" "$OUT/sweep.log" | tail -n 30
 fi

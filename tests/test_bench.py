@@ -367,6 +367,17 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     # past the deadline no step starts (`step_fits` by hand below)
     assert ppo_sweep.main([*argv, "--deadline", "0", "--runs", "dense:1e-2"]) == 0
     assert log.read_text().splitlines()[-1] == json.dumps(redone)
+    # a second fine-tuning seed: a run of its own, scored on the same setups as the rows before
+    assert ppo_sweep.main([*argv, "--kl-coef", "0", "--train-seeds", "0", "1", "--runs", "dense:1e-3"]) == 0
+    rows = [json.loads(x) for x in log.read_text().splitlines()]
+    seed1 = [r for r in rows if r["run"] == "dense-lr0.001-klc0-seed1"]
+    assert [(r["episodes"], r["train_seed"]) for r in seed1] == [(2, 1), (4, 1)]
+    assert len(rows) == 13 and all(len(r["eval"]["sample"]["success"]) == n for r in seed1)
+    seed0 = json.loads((tmp_path / "s" / "dense-lr0.001-klc0.metrics.jsonl").read_text().splitlines()[0])
+    seed1_log = json.loads(
+        (tmp_path / "s" / "dense-lr0.001-klc0-seed1.metrics.jsonl").read_text().splitlines()[0]
+    )
+    assert seed1_log["mean_value"] != seed0["mean_value"]  # other rollouts: another key
 
 
 def test_ppo_sweep_starts_a_step_only_when_one_as_long_as_the_longest_fits():

@@ -174,7 +174,7 @@ def main(argv=None) -> int:
     suffix += "" if args.kl_coef is None else f"-klc{args.kl_coef:g}"
     suffix += "" if args.kl_target is None else f"-klt{args.kl_target:g}"
     kl = {k: getattr(args, k) for k in ("kl_coef", "kl_target") if getattr(args, k) is not None}
-    train_seeds = args.train_seeds or [args.seed]
+    train_seeds = list(dict.fromkeys(args.train_seeds or [args.seed]))  # a seed given twice runs once
     for (reward, lr, norm), train_seed in ((r, t) for r in args.runs for t in train_seeds):
         name = f"{reward}-lr{lr:g}" + ("" if norm == "none" else f"-norm{norm}") + suffix
         name += "" if train_seed == args.seed else f"-seed{train_seed}"

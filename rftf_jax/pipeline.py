@@ -433,17 +433,20 @@ def step_names(preset: Preset) -> list[str]:
     """The protocol's steps in the order they run (the names of `stages/<step>.json` and of --until).
 
     The steps that read the datasets come first (demonstrations, BC, the value model): a run split
-    over several GPU calls carries checkpoints between them, not the datasets. Then fine-tuning (RFTF
+    over several GPU calls carries checkpoints between them, not the datasets; then the BC budget runs'
+    single-task evaluations (the curve against the number of demonstrations: once scored, their
+    checkpoints need not travel between calls). Then fine-tuning (RFTF
     and the sparse ablation, in ABC and D), the CALVIN chains of the base and the fine-tuned policies
     (the paper's tables), and last the single-task evaluations (per-task diagnostics), so that a run
     cut short by its device time has the tables first."""
     names = ["demos-ABC", "demos-D", "bc"] + [f"bc-k{k}" for k in preset.bc_budgets]
     names += ["value", "value-check"]
+    if preset.task_episodes:
+        names += [f"tasks-bc-k{k}-D" for k in preset.bc_budgets]
     ppo = [f"ppo-{s}-{r}" for s, r in PPO_RUNS]
     names += ppo + ["eval-base"] + [f"eval-{n}" for n in ppo]
     if preset.task_episodes:
-        names += ["tasks-bc-all-D", "tasks-bc-all-ABC"] + [f"tasks-bc-k{k}-D" for k in preset.bc_budgets]
-        names += [f"tasks-{n}-D" for n in ppo]
+        names += ["tasks-bc-all-D", "tasks-bc-all-ABC"] + [f"tasks-{n}-D" for n in ppo]
     return names
 
 
@@ -514,9 +517,10 @@ def step_owner(name: str, workers: int) -> int:
     evaluations (single-task and chains) on the last worker, the fine-tuning runs dealt out in turn,
     each with its chain evaluation, and the rest (demonstrations in ABC, BC, the value model, the
     fine-tuned policies' single-task evaluations) on worker 0; demos-D on worker 1. With 2 workers the
-    tiny preset's work after BC splits about evenly (docs/results.md). Each worker compiles the
-    evaluator and the iteration for itself: MJX Warp's calls number themselves per process, so the
-    workers' programs differ in the compilation cache."""
+    tiny preset's work after BC splits about evenly (docs/results.md; measured before session 33 put
+    the chains before the single-task steps, after which the tiny protocol took 391 s against 330-530
+    s before). Each worker compiles the evaluator and the iteration for itself: MJX Warp's calls
+    number themselves per process, so the workers' programs differ in the compilation cache."""
     if workers == 1:
         return 0
     for i, (scenes, reward) in enumerate(PPO_RUNS):
@@ -715,7 +719,8 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
                 part = slice(r_ * preset.eval_sequences, (r_ + 1) * preset.eval_sequences)
                 res = evaluate.summarize(done[part], np.asarray(setups[2]))
                 per_seed.append(res | {"seed": s, "diverged": int(diverged[part].sum())})
-            # per chain, seeds in turn: every policy runs the same chains, so differences pair
+            # seed-major (seed 0's N chains, then seed 1's: per_seed's slices); every policy runs the
+            # same chains, so differences pair
             lengths = done[: reps * preset.eval_sequences].astype(int).tolist()
             return {"per_seed": per_seed, "wall_s": wall, "chain_lengths": lengths, **_mean_std(per_seed)}
 
@@ -725,6 +730,13 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
             "max_steps": preset.eval_max_steps,
         }
         evals[label] = r.step(f"eval-{label}", cfg, eval_fn, deps=(dep,))
+
+    # the budget runs' single-task scores first: once scored, their checkpoints need not travel
+    budget_tasks = {}
+    if preset.task_episodes:
+        for k, path in budget_paths.items():
+            name = f"tasks-bc-k{k}-D"
+            budget_tasks[f"bc-k{k}-D"] = single_task(name, path, EVAL_SCENE, "eval", (f"bc-k{k}",))
 
     # -- fine-tuning ---------------------------------------------------------------------------------
     ppo_paths = {}
@@ -767,11 +779,9 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
 
     tasks = {}
     if preset.task_episodes:
-        for label, path in [("all", bc_path)] + [(f"k{k}", p) for k, p in budget_paths.items()]:
-            dep = "bc" if label == "all" else f"bc-{label}"
-            tasks[f"bc-{label}-D"] = single_task(f"tasks-bc-{label}-D", path, EVAL_SCENE, "eval", (dep,))
-            if label == "all":
-                tasks["bc-all-ABC"] = single_task("tasks-bc-all-ABC", path, TRAIN_SCENES, "train", (dep,))
+        tasks["bc-all-D"] = single_task("tasks-bc-all-D", bc_path, EVAL_SCENE, "eval", ("bc",))
+        tasks["bc-all-ABC"] = single_task("tasks-bc-all-ABC", bc_path, TRAIN_SCENES, "train", ("bc",))
+        tasks |= budget_tasks
         for name, path in ppo_paths.items():
             tasks[f"{name}-D"] = single_task(f"tasks-{name}-D", path, EVAL_SCENE, "eval", (name,))
 
@@ -784,7 +794,16 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
     r.wall = {k: r.wall[k] for k in step_names(preset) if k in r.wall}
     wall = time.perf_counter() - t_start
     summary = _summary(
-        preset_name, preset, r, root, evals, tasks, ppo_paths, wall, _device(), jax.default_backend()
+        preset_name,
+        preset,
+        r,
+        root,
+        evals,
+        tasks,
+        ppo_paths,
+        wall,
+        " / ".join(sorted(set(r.devices.values()))) or _device(),
+        jax.default_backend(),
     )
     try:
         from rftf_jax import plots
@@ -912,7 +931,9 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
         },
         "single_task": {k: _without(v, "success") for k, v in tasks.items()},
         "paired": {
-            "avg_len": _paired({k: (v or {}).get("chain_lengths") for k, v in evals.items()}),
+            "avg_len": _paired(
+                {k: (v or {}).get("chain_lengths") for k, v in evals.items()}, replicas=len(preset.eval_seeds)
+            ),
             "single_task_D": _paired(
                 {
                     ("base" if k == "bc-all-D" else k.removesuffix("-D")): (v or {}).get("success")
@@ -939,16 +960,18 @@ def comparisons() -> list[tuple[str, str]]:
     )
 
 
-def _paired(items: dict[str, list | None]) -> dict:
+def _paired(items: dict[str, list | None], replicas: int = 1) -> dict:
     """Mean and standard error of the per-item differences a - b for each of `comparisons()` whose
-    two policies were scored on the same items (chains or episodes, [N] each); stamps made before
-    the per-item lists were kept have none and give no entry."""
+    two policies were scored on the same items ([replicas * N] each, replica-major); stamps made
+    before the per-item lists were kept have none and give no entry. The replicas of an item (the
+    evaluation seeds of one CALVIN sequence) are averaged first: they share the sequence, so the
+    error is over the N items, and n counts those."""
     out = {}
     for a, b in comparisons():
         xa, xb = items.get(a), items.get(b)
-        if xa is None or xb is None or len(xa) != len(xb) or len(xa) < 2:
+        if xa is None or xb is None or len(xa) != len(xb) or len(xa) < 2 * replicas:
             continue
-        d = np.asarray(xa, float) - np.asarray(xb, float)
+        d = (np.asarray(xa, float) - np.asarray(xb, float)).reshape(replicas, -1).mean(0)
         out[f"{a} - {b}"] = {
             "mean": float(d.mean()),
             "se": float(d.std(ddof=1) / np.sqrt(d.size)),
@@ -1011,21 +1034,31 @@ def render_markdown(s: dict) -> str:
     ]
     paired = s.get("paired", {})
     if paired.get("avg_len") or paired.get("single_task_D"):
-        cell = lambda r: f"{r['mean']:+.3f} ± {r['se']:.3f} ({r['n']})" if r else "not run"  # noqa: E731
+
+        def cell(r: dict | None, ran: bool) -> str:
+            if r:
+                return f"{r['mean']:+.3f} ± {r['se']:.3f} ({r['n']})"
+            return "no per-item data (older stamps)" if ran else "not run"
+
+        task_name = lambda n: "bc-all-D" if n == "base" else f"{n}-D"  # noqa: E731
         lines += [
             "## Paired differences",
             "",
             "Each pair of policies ran the same chains (and the same single-task episodes): mean ± standard",
-            "error of the per-chain (per-episode) difference, and how many; one training run each.",
+            "error of the per-chain difference (averaged over the evaluation seeds, which replay the same",
+            "sequences) and of the per-episode difference, and how many; one training run each.",
             "",
             "| comparison | Avg. Len. | single-task success in D |",
             "|---|---|---|",
         ]
         for a, b in comparisons():
             k = f"{a} - {b}"
-            lines.append(
-                f"| {k} | {cell(paired['avg_len'].get(k))} | {cell(paired['single_task_D'].get(k))} |"
+            chains = cell(paired["avg_len"].get(k), bool(ev.get(a) and ev.get(b)))
+            single = cell(
+                paired["single_task_D"].get(k),
+                bool(s["single_task"].get(task_name(a)) and s["single_task"].get(task_name(b))),
             )
+            lines.append(f"| {k} | {chains} | {single} |")
         lines.append("")
     lines += ["## Value model", ""]
     if s["value"]["epochs"]:

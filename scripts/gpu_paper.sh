@@ -41,7 +41,14 @@ if [ -n "${FROM:-}" ] && [ ! -d "$RES/stages" ]; then
   # the base's training logs (the summary's value-model curve); stamps.tar before session 33 lacks them
   for f in "$FROM"/bc.*.jsonl "$FROM"/value.*.jsonl; do [ -f "$f" ] && cp "$f" "$RES/"; done
   for f in "$FROM"/stages/*.json; do
-    case $(basename "$f") in ppo-* | tasks-ppo-* | eval-ppo-*) ;; *) cp "$f" "$RES/stages/" ;; esac
+    case $(basename "$f") in
+      ppo-* | tasks-ppo-* | eval-ppo-*) ;;
+      # evaluations stamped before session 33 lack the per-chain / per-episode lists the summary's
+      # paired differences need: left behind, they run again
+      eval-*) grep -q '"chain_lengths"' "$f" && cp "$f" "$RES/stages/" ;;
+      tasks-*) grep -q '"success": \[' "$f" && cp "$f" "$RES/stages/" ;;
+      *) cp "$f" "$RES/stages/" ;;
+    esac
   done
   echo "started $RES from $FROM: $(ls "$RES/stages" | tr '\n' ' ')"
 fi

@@ -262,7 +262,10 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     assert set(s["paired"]["avg_len"]) == {f"{a} - {b}" for a, b in pipeline.comparisons()}
     for a, b in pipeline.comparisons():
         d = s["paired"]["avg_len"][f"{a} - {b}"]
-        assert d["n"] == 4 and d["mean"] == pytest.approx(ev[a]["avg_len"]["mean"] - ev[b]["avg_len"]["mean"])
+        assert d["n"] == 2 and d["mean"] == pytest.approx(ev[a]["avg_len"]["mean"] - ev[b]["avg_len"]["mean"])
+    stamp = json.loads((out / "stages" / "eval-ppo-D-dense.json").read_text())["result"]
+    for r, seed in enumerate(stamp["per_seed"]):  # seed-major: seed r's chains are slice r
+        assert np.mean(stamp["chain_lengths"][2 * r : 2 * r + 2]) == pytest.approx(seed["avg_len"])
     d = s["paired"]["single_task_D"]["ppo-D-dense - base"]
     success = {k: json.loads((out / "stages" / f"tasks-{k}.json").read_text())["result"]["success"]
                for k in ("ppo-D-dense-D", "bc-all-D")}  # fmt: skip
@@ -300,3 +303,17 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     assert "No per-epoch log" in (out / "summary.md").read_text()
     with pytest.raises(FileNotFoundError, match="no run under"):
         pipeline.report(tmp_path / "nothing", progress=False)
+
+
+def test_paired_differences_by_hand():
+    """`_paired`: mean and standard error of a - b per item, the evaluation seeds' replicas of an item
+    averaged first (they replay the same sequence), pairs with a missing or unequal list left out."""
+    base = [0, 1, 0, 1, 2, 0]  # 2 replicas x 3 chains, replica-major
+    tuned = [1, 1, 0, 2, 2, 1]  # per chain over the replicas: d = (1 + 1) / 2, (0 + 0) / 2, (0 + 1) / 2
+    items = {"base": base, "ppo-D-dense": tuned, "ppo-D-sparse": base[:4], "ppo-ABC-dense": None}
+    out = pipeline._paired(items, replicas=2)
+    d = np.array([1.0, 0.0, 0.5])
+    assert set(out) == {"ppo-D-dense - base"}
+    assert out["ppo-D-dense - base"] == pytest.approx({"mean": 0.5, "se": d.std(ddof=1) / np.sqrt(3), "n": 3})
+    single = pipeline._paired({"base": [0, 0, 1, 1], "ppo-D-dense": [1, 0, 1, 1]})
+    assert single["ppo-D-dense - base"] == pytest.approx({"mean": 0.25, "se": 0.25, "n": 4})

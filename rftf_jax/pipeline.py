@@ -435,10 +435,10 @@ def step_names(preset: Preset) -> list[str]:
     The steps that read the datasets come first (demonstrations, BC, the value model): a run split
     over several GPU calls carries checkpoints between them, not the datasets; then the BC budget runs'
     single-task evaluations (the curve against the number of demonstrations: once scored, their
-    checkpoints need not travel between calls). Then fine-tuning (RFTF
-    and the sparse ablation, in ABC and D), the CALVIN chains of the base and the fine-tuned policies
-    (the paper's tables), and last the single-task evaluations (per-task diagnostics), so that a run
-    cut short by its device time has the tables first."""
+    checkpoints need not travel between calls). Then fine-tuning (RFTF and the sparse ablation, in
+    ABC and D), the CALVIN chains of the base and the fine-tuned policies (the paper's tables), and
+    last the single-task evaluations (per-task diagnostics), so that a run cut short by its device
+    time has the tables first."""
     names = ["demos-ABC", "demos-D", "bc"] + [f"bc-k{k}" for k in preset.bc_budgets]
     names += ["value", "value-check"]
     if preset.task_episodes:
@@ -802,7 +802,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         tasks,
         ppo_paths,
         wall,
-        " / ".join(sorted(set(r.devices.values()))) or _device(),
+        _machines(r.devices) or _device(),
         jax.default_backend(),
     )
     try:
@@ -850,9 +850,8 @@ def report(out: str | os.PathLike, progress: bool = True) -> dict:
     evals = {n[len("eval-") :]: r.results[n] for n in names if n.startswith("eval-") and n in stamps}
     tasks = {n[len("tasks-") :]: r.results[n] for n in names if n.startswith("tasks-") and n in stamps}
     # a run split over calls may have used several machines: each stamp names its own
-    devices = " / ".join(sorted({st.get("device", "not recorded") for st in stamps.values()}))
     summary = _summary(
-        saved["preset"], preset, r, root, evals, tasks, ppo_paths, sum(r.wall.values()), devices,
+        saved["preset"], preset, r, root, evals, tasks, ppo_paths, sum(r.wall.values()), _machines(r.devices),
         "report of the stamps",
     )  # fmt: skip
     summary["missing"] = [n for n in names if n not in stamps]
@@ -932,21 +931,25 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
         "single_task": {k: _without(v, "success") for k, v in tasks.items()},
         "paired": {
             "avg_len": _paired(
-                {k: (v or {}).get("chain_lengths") for k, v in evals.items()}, replicas=len(preset.eval_seeds)
+                {k: v.get("chain_lengths") for k, v in evals.items()}, replicas=len(preset.eval_seeds)
             ),
-            "single_task_D": _paired(
-                {
-                    ("base" if k == "bc-all-D" else k.removesuffix("-D")): (v or {}).get("success")
-                    for k, v in tasks.items()
-                    if k.endswith("-D")
-                }
-            ),
+            "single_task_D": _paired({p: tasks.get(_task_key(p), {}).get("success") for p in _POLICIES}),
         },
     }
 
 
-def _without(res: dict | None, key: str) -> dict | None:
-    return None if res is None else {k: v for k, v in res.items() if k != key}
+def _machines(devices: dict[str, str]) -> str:
+    """The machines a run's steps ran on, as the summary names them ("" for none)."""
+    return " / ".join(sorted(set(devices.values())))
+
+
+def _without(res: dict, key: str) -> dict:
+    return {k: v for k, v in res.items() if k != key}
+
+
+def _task_key(policy: str) -> str:
+    """A policy's single-task evaluation in D (`tasks-<key>` step) by its chain evaluation's name."""
+    return "bc-all-D" if policy == "base" else f"{policy}-D"
 
 
 def comparisons() -> list[tuple[str, str]]:
@@ -958,6 +961,9 @@ def comparisons() -> list[tuple[str, str]]:
         + [(f"ppo-{s}-dense", f"ppo-{s}-sparse") for s in ("ABC", "D")]
         + [(f"ppo-D-{r}", f"ppo-ABC-{r}") for r in ("dense", "sparse")]
     )
+
+
+_POLICIES = ["base"] + [f"ppo-{s}-{r}" for s, r in PPO_RUNS]
 
 
 def _paired(items: dict[str, list | None], replicas: int = 1) -> dict:
@@ -1040,7 +1046,6 @@ def render_markdown(s: dict) -> str:
                 return f"{r['mean']:+.3f} ± {r['se']:.3f} ({r['n']})"
             return "no per-item data (older stamps)" if ran else "not run"
 
-        task_name = lambda n: "bc-all-D" if n == "base" else f"{n}-D"  # noqa: E731
         lines += [
             "## Paired differences",
             "",
@@ -1056,7 +1061,7 @@ def render_markdown(s: dict) -> str:
             chains = cell(paired["avg_len"].get(k), bool(ev.get(a) and ev.get(b)))
             single = cell(
                 paired["single_task_D"].get(k),
-                bool(s["single_task"].get(task_name(a)) and s["single_task"].get(task_name(b))),
+                bool(s["single_task"].get(_task_key(a)) and s["single_task"].get(_task_key(b))),
             )
             lines.append(f"| {k} | {chains} | {single} |")
         lines.append("")
@@ -1115,10 +1120,11 @@ def render_markdown(s: dict) -> str:
         lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in s["figures"]]
     lines += ["", "## Wall-clock per step (s)", ""]
     devices = s.get("step_devices", {})
-    if len(set(devices.values())) > 1:  # a run continued from another's steps (FROM=) or machine
-        lines += ["| step | wall (s) | device |", "|---|---|---|"]
-        lines += [f"| {k} | {v} | {devices.get(k, 'not recorded')} |" for k, v in s["wall_s"].items()]
-    else:
-        lines += ["| step | wall (s) |", "|---|---|"]
-        lines += [f"| {k} | {v} |" for k, v in s["wall_s"].items()]
+    mixed = len(set(devices.values())) > 1  # a run continued from another's steps (FROM=) or machine
+    lines += ["| step | wall (s) | device |" if mixed else "| step | wall (s) |"]
+    lines += ["|---|---|---|" if mixed else "|---|---|"]
+    lines += [
+        f"| {k} | {v} |" + (f" {devices.get(k, 'not recorded')} |" if mixed else "")
+        for k, v in s["wall_s"].items()
+    ]
     return "\n".join(lines) + "\n"

@@ -25,8 +25,8 @@ so far (`step_fits`; a GPU call's timeout would otherwise cut a step, compile an
 with the same --out-dir, it continues: the evaluation points already in sweep.jsonl are skipped
 (fine-tuning resumes from each run's last checkpoint), so a sweep may span several GPU calls on one
 warm machine, or grow by new --runs. `--train-seeds 0 1 2` repeats every run with each fine-tuning seed on the
-same evaluation setups: the spread between training runs, against which the paired differences
-between rewards can be read.
+same evaluation setups (all runs of one seed, then the next): the spread between training runs,
+against which the paired differences between rewards can be read.
 """
 
 from __future__ import annotations
@@ -175,7 +175,9 @@ def main(argv=None) -> int:
     suffix += "" if args.kl_target is None else f"-klt{args.kl_target:g}"
     kl = {k: getattr(args, k) for k in ("kl_coef", "kl_target") if getattr(args, k) is not None}
     train_seeds = list(dict.fromkeys(args.train_seeds or [args.seed]))  # a seed given twice runs once
-    for (reward, lr, norm), train_seed in ((r, t) for r in args.runs for t in train_seeds):
+    # seed-major: a sweep cut by its deadline leaves every run of the seeds it reached, so the
+    # runs (dense against sparse, say) compare within each training seed
+    for (reward, lr, norm), train_seed in ((r, t) for t in train_seeds for r in args.runs):
         name = f"{reward}-lr{lr:g}" + ("" if norm == "none" else f"-norm{norm}") + suffix
         name += "" if train_seed == args.seed else f"-seed{train_seed}"
         cfg = dataclasses.replace(base_cfg, dense=reward == "dense", lr=lr, kl_estimator=args.kl_estimator,

@@ -14,6 +14,7 @@ value model) and `ppo/<run>.metrics.jsonl` (fine-tuning). A figure whose inputs 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -136,8 +137,9 @@ def sweep_curves(rows: list[dict], path) -> Path:
     """Held-out single-task success against fine-tuning episodes, a line per run of a fine-tuning
     sweep (`bench/ppo_sweep.py`'s sweep.jsonl rows: run, reward, lr, episodes and per evaluation mode
     the mean over tasks), a panel per mode; each line starts at the base policy's row (episodes 0),
-    dense solid, sparse dashed, a colour per learning rate and advantage norm (marked too); error bars
-    are the paired standard error against the base row, episode by episode."""
+    dense solid, sparse dashed, a colour per learning rate and advantage norm (marked too), runs of
+    another fine-tuning seed (`...-seedS`) lighter; error bars are the paired standard error against the base
+    row, episode by episode."""
     plt = _plt()
     base = next((r for r in rows if r["run"] == "base"), None)
     modes = list((base or rows[0])["eval"])
@@ -160,7 +162,11 @@ def sweep_curves(rows: list[dict], path) -> Path:
             colour = f"C{colours.index((rs[0]['lr'], norm(rs[0])))}"
             marker = {"batch": "^", "task": "s"}.get(norm(rs[0]), ".")
             x, y, se = zip(*pts, strict=True)
-            ax.errorbar(x, y, yerr=se, fmt=style, marker=marker, ms=4, capsize=2, color=colour, label=name)
+            # another fine-tuning seed of a run (`--train-seeds`): its colour and style, drawn lighter
+            extra = dict(alpha=0.45, lw=0.9) if re.search(r"-seed\d+$", name) else {}
+            ax.errorbar(
+                x, y, yerr=se, fmt=style, marker=marker, ms=4, capsize=2, color=colour, label=name, **extra
+            )
         if base:
             ax.axhline(base["eval"][mode]["mean_task_success"], color="0.6", lw=0.8, zorder=0)
         ax.set(xlabel="fine-tuning episodes", ylabel="single-task success (held-out setups)",

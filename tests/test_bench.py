@@ -435,3 +435,50 @@ def test_policy_shift_is_zero_against_itself_and_sees_another_run(tmp_path, caps
     with pytest.raises(SystemExit) as exit_info:
         policy_shift.main([*argv, "--tuned", str(tmp_path / "w")])
     assert exit_info.value.code == 2 and "another model config" in capsys.readouterr().err
+
+
+def test_sweep_seeds_pairs_runs_within_each_training_seed(tmp_path, capsys):
+    import sweep_seeds
+
+    def r(run, success, episodes=4, **kw):
+        return {"run": run, "episodes": episodes, "eval": {"greedy": {"success": success}}, **kw}
+
+    # two sweeps on the same setups: the first's seed-0 rows predate `train_seed`
+    (tmp_path / "a.jsonl").write_text("\n".join(json.dumps(x) for x in [
+        r("base", [0, 0, 1, 1], episodes=0),
+        r("dense", [1, 0, 1, 1]),
+        r("sparse", [0, 0, 1, 1]),
+        r("dense", [0, 0, 0, 0], episodes=2),  # another evaluation point: left out
+    ]))  # fmt: skip
+    (tmp_path / "b.jsonl").write_text("\n".join(json.dumps(x) for x in [
+        r("base", [0, 1, 1, 1], episodes=0),
+        r("dense-seed1", [1, 1, 1, 1], train_seed=1),
+        r("sparse-seed1", [0, 1, 1, 1], train_seed=1),
+        r("dense-seed2", [1, 1, 1, 1], train_seed=2),  # no sparse of seed 2: not a pair
+    ]))  # fmt: skip
+    out = tmp_path / "rep.json"
+    argv = [
+        str(tmp_path / "a.jsonl"),
+        str(tmp_path / "b.jsonl"),
+        "--episodes",
+        "4",
+        "--pair",
+        "dense",
+        "sparse",
+    ]
+    assert sweep_seeds.main([*argv, "--out", str(out)]) == 0
+    g = json.loads(out.read_text())["modes"]["greedy"]
+    assert g["base_rows"] == [50.0, 75.0] and g["base"] == 62.5  # the bases averaged per episode
+    assert [p["seed"] for p in g["per_seed"]] == [0, 1]
+    s0, s1 = g["per_seed"]
+    # seed 0: dense - sparse = [1, 0, 0, 0] per episode: mean 25, std 0.5, se 0.5 / 2 = 0.25
+    assert s0["difference"][0] == pytest.approx(25.0) and s0["difference"][1] == pytest.approx(25.0)
+    assert s1["dense - base"][0] == pytest.approx(100 * (1 - 0.625))
+    o = g["over_seeds"]["difference"]
+    assert o["mean"] == pytest.approx(25.0) and o["std"] == pytest.approx(0.0) and o["n"] == 2
+    assert "| 1 | 100.0 | 75.0 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # no seed with both runs there
+        sweep_seeds.main([*argv[:2], "--episodes", "2", "--pair", "dense", "sparse"])
+    with pytest.raises(SystemExit):  # the same seed's run twice
+        sweep_seeds.main([str(tmp_path / "a.jsonl"), *argv])
+    assert "two rows of 'dense', seed 0" in capsys.readouterr().err

@@ -55,8 +55,13 @@ def test_normalized_ignores_invalid_entries():
 def test_a_sweeps_curves_start_at_the_base_row(tmp_path):
     ev = lambda x: {"sample": {"mean_task_success": x}, "greedy": {"mean_task_success": x / 2}}  # noqa: E731
     rows = [{"run": "base", "reward": None, "lr": 0.0, "episodes": 0, "eval": ev(0.4)}]
-    for reward, lr in (("dense", 1e-3), ("sparse", 1e-3), ("dense", 3e-4)):
-        name = f"{reward}-lr{lr:g}"
+    for reward, lr, seed in (
+        ("dense", 1e-3, ""),
+        ("sparse", 1e-3, ""),
+        ("dense", 3e-4, ""),
+        ("dense", 1e-3, "-seed1"),
+    ):
+        name = f"{reward}-lr{lr:g}{seed}"
         rows += [{"run": name, "reward": reward, "lr": lr, "episodes": e, "eval": ev(0.4 + e / 1e4)}
                  for e in (1000, 2000)]  # fmt: skip
     out = plots.sweep_curves(rows, tmp_path / "sweep.png")

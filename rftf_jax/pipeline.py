@@ -343,13 +343,15 @@ class Runner:
             return saved["result"]
         if self.progress:
             print(f"[{name}] running", flush=True)
-        t0 = time.perf_counter()
+        started, t0 = time.time(), time.perf_counter()
         result = _jsonable(fn())
         wall = round(time.perf_counter() - t0, 1)
+        # when and by which worker, with its inputs: the order a run took can be read back
         _write_json(
             stamp,
             {"name": name, "hash": h, "config": config, "result": result, "wall_s": wall,
-             "device": _device()},
+             "device": _device(), "started_unix": started, "finished_unix": time.time(),
+             "worker": self.worker, "inputs": list(deps)},
         )  # fmt: skip
         if self.progress:
             print(f"[{name}] finished in {wall:.0f} s", flush=True)

@@ -249,7 +249,15 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     s = pipeline.run("micro", out=out, preset=micro_preset(), progress=False, workers=2)
     assert (out / "worker1.log").exists()
     assert not s["skipped"]
-    assert list(s["wall_s"]) == pipeline.step_names(micro_preset())  # every step, in order
+    names = pipeline.step_names(micro_preset())
+    assert list(s["wall_s"]) == names  # every step
+    stamps = {n: json.loads((out / "stages" / f"{n}.json").read_text()) for n in names}
+    for w in (0, 1):  # each worker ran its steps in the protocol's order, and each after its inputs
+        mine = [n for n in names if stamps[n]["worker"] == w]
+        assert mine and sorted(mine, key=lambda n: stamps[n]["started_unix"]) == mine
+    for n, st in stamps.items():
+        assert all(stamps[d]["finished_unix"] <= st["started_unix"] for d in st["inputs"]), n
+    assert stamps["eval-base"]["started_unix"] < stamps["tasks-bc-all-D"]["started_unix"]  # chains first
     for name in ["base"] + [f"ppo-{a}-{b}" for a, b in pipeline.PPO_RUNS]:
         res = s["eval"]["policies"][name]
         assert len(res["per_seed"]) == 2 and all(r["num_chains"] == 2 for r in res["per_seed"])

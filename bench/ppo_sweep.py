@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     settings_file.write_text(json.dumps(meta, indent=1, default=str))
     logged = set()
     if log.exists():
-        logged = {(r["run"], r["episodes"]) for r in map(json.loads, log.read_text().splitlines())}
+        logged = {(r["run"], r["episodes"]) for r in checkpoint.read_log(log)}
 
     longest = 0.0  # the longest step of this call so far, in seconds
 
@@ -194,7 +194,7 @@ def main(argv=None) -> int:
             params, _ = bc.load_policy(ckpt)
             # iteration `done`'s metrics from the run's log, also when this call trained nothing (an
             # earlier call reached `done` and was cut before its evaluation)
-            last = json.loads(checkpoint.run_log(ckpt).read_text().splitlines()[-1])
+            last = checkpoint.read_log(checkpoint.run_log(ckpt))[-1]
             write({"run": name, "reward": reward, "lr": lr, "adv_norm": norm, "train_seed": train_seed,
                    "episodes": done * cfg.num_envs, "train_s": round(train_s, 1), "last": last,
                    "eval": score(params)})  # fmt: skip
@@ -203,7 +203,7 @@ def main(argv=None) -> int:
     try:
         from rftf_jax import plots
 
-        plots.sweep_curves([json.loads(x) for x in log.read_text().splitlines()], out / "sweep.png")
+        plots.sweep_curves(checkpoint.read_log(log), out / "sweep.png")
     except ImportError:  # matplotlib is the optional `plot` extra
         pass
     return 0

@@ -170,14 +170,12 @@ def main(argv=None) -> int:
         rows = {n: json.loads(eval_path(n).read_text()) for n in names if eval_path(n).exists()}
         base = rows.get("base")
         value_log = checkpoint.run_log(out / "value")
-        value_epochs = []
-        if value_log.exists():
-            value_epochs = [json.loads(x) for x in value_log.read_text().splitlines()]
+        value_epochs = checkpoint.read_log(value_log)
         finetune_logs = {}
         for name in names[1:]:
             log = checkpoint.run_log(out / name)
             if log.exists():
-                finetune_logs[name] = [json.loads(x) for x in log.read_text().splitlines()]
+                finetune_logs[name] = checkpoint.read_log(log)
         result = {
             "benchmark": "rftf_check", "meta": benchlib.meta(), "settings": settings,
             "value": value_epochs, "finetune": finetune_logs, "policies": {},

@@ -131,6 +131,14 @@ def run_log(out_dir: str | os.PathLike, kind: str = "metrics") -> Path:
     return out_dir.parent / f"{out_dir.name}.{kind}.jsonl"
 
 
+def read_log(path: str | os.PathLike) -> list[dict]:
+    """The rows of a JSON-lines log (`run_log`, a sweep's sweep.jsonl); [] when it does not exist."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+
+
 def append_log(path: str | os.PathLike, row: dict) -> None:
     """Appends one JSON row to a run's log (`<run>.metrics.jsonl` and the like)."""
     with open(path, "a", encoding="utf-8") as f:

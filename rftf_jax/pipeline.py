@@ -418,12 +418,6 @@ class Runner:
             raise WorkerError(f"worker 0 is gone; worker {self.worker} stops")
 
 
-def _read_jsonl(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
 def _mean_std(per_seed: list[dict]) -> dict:
     return {
         k: {"mean": float(np.mean([r[k] for r in per_seed])), "std": float(np.std([r[k] for r in per_seed]))}
@@ -904,9 +898,9 @@ def _value_examples(params, ds, scorer, n: int) -> list[dict]:
 def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall, device, backend) -> dict:
     curves = {}
     for n, path in ppo_paths.items():
-        rows = _read_jsonl(checkpoint.run_log(path))
+        rows = checkpoint.read_log(checkpoint.run_log(path))
         curves[n] = [{k: row[k] for k in ("episodes", "success_rate", "kl", "mean_reward")} for row in rows]
-    value_rows = _read_jsonl(checkpoint.run_log(root / "value"))
+    value_rows = checkpoint.read_log(checkpoint.run_log(root / "value"))
     demos_res = {k: r.results[k] for k in ("demos-ABC", "demos-D") if k in r.results}
     return {
         "preset": name,

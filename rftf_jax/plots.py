@@ -29,12 +29,6 @@ def _plt():
     return plt
 
 
-def _jsonl(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
 def normalized(values, valid=None) -> np.ndarray:
     """`rewards.normalize_values` (the reward shaping's per-episode min-max to [0, 1]), with invalid
     entries as NaN so plots leave them out."""
@@ -181,14 +175,16 @@ def sweep_curves(rows: list[dict], path) -> Path:
 def plot_run(root) -> list[str]:
     """Every figure whose inputs exist under a run's directory, into `<root>/figures/`; returns the
     paths written (relative to root)."""
+    from rftf_jax.checkpoint import read_log
+
     root = Path(root)
     figs = root / "figures"
     figs.mkdir(parents=True, exist_ok=True)
     written = []
-    train = _jsonl(root / "value.train.jsonl")
+    train = read_log(root / "value.train.jsonl")
     if train:
         written.append(
-            value_training(train, _jsonl(root / "value.metrics.jsonl"), figs / "value_training.png")
+            value_training(train, read_log(root / "value.metrics.jsonl"), figs / "value_training.png")
         )
     check = root / "stages" / "value-check.json"
     expert = {}
@@ -202,7 +198,7 @@ def plot_run(root) -> list[str]:
     if any(expert.values()) or rollouts:
         written.append(value_curves(expert, rollouts, figs / "value_curves.png"))
     curves = {
-        f"ppo-{f.name.removesuffix('.metrics.jsonl')}": _jsonl(f)
+        f"ppo-{f.name.removesuffix('.metrics.jsonl')}": read_log(f)
         for f in sorted((root / "ppo").glob("*.metrics.jsonl"))
     }
     if any(curves.values()):

@@ -200,10 +200,12 @@ def test_interrupted_write_is_not_latest(tmp_path, monkeypatch):
 def test_trim_log_keeps_rows_up_to_the_restored_step(tmp_path):
     log = tmp_path / "run.metrics.jsonl"
     checkpoint.trim_log(log, "step", 0)  # no log yet: nothing to do
+    assert checkpoint.read_log(log) == []
     assert not log.exists()
     for step in (10, 20, 30):
         checkpoint.append_log(log, {"step": step, "loss": 1.0 / step})
     checkpoint.trim_log(log, "step", 20)
+    assert [r["step"] for r in checkpoint.read_log(log)] == [10, 20]
     assert [r["step"] for r in map(json.loads, log.read_text().splitlines())] == [10, 20]
     checkpoint.trim_log(log, "step", 0)
     assert log.read_text() == ""

@@ -24,9 +24,9 @@ fine-tuning and its evaluation) only when it would end by then if it took as lon
 so far (`step_fits`; a GPU call's timeout would otherwise cut a step, compile and all). Run again
 with the same --out-dir, it continues: the evaluation points already in sweep.jsonl are skipped
 (fine-tuning resumes from each run's last checkpoint), so a sweep may span several GPU calls on one
-warm machine, or grow by new --runs. `--train-seeds 0 1 2` repeats every run with each fine-tuning seed on the
-same evaluation setups (all runs of one seed, then the next): the spread between training runs,
-against which the paired differences between rewards can be read.
+warm machine, or grow by new --runs. `--train-seeds 0 1 2` repeats every run with each fine-tuning
+seed on the same evaluation setups (all runs of one seed, then the next): the spread between
+training runs, against which the paired differences between rewards can be read.
 """
 
 from __future__ import annotations

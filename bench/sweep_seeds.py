@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 from pathlib import Path
 
+import benchlib  # noqa: F401  (puts the repo root on sys.path)
 import numpy as np
 
-_SEED = re.compile(r"-seed(\d+)$")
+from rftf_jax.plots import RUN_SEED
 
 
 def load_rows(paths, default_seed: int = 0) -> list[dict]:
@@ -34,7 +34,7 @@ def load_rows(paths, default_seed: int = 0) -> list[dict]:
     for path in paths:
         for line in Path(path).read_text().splitlines():
             r = json.loads(line)
-            m = _SEED.search(r["run"])
+            m = RUN_SEED.search(r["run"])
             r["base_run"] = r["run"][: m.start()] if m else r["run"]
             r.setdefault("train_seed", int(m.group(1)) if m else default_seed)
             r["source"] = str(path)

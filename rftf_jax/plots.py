@@ -19,6 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+# the name suffix of a run fine-tuned with another seed than its sweep's --seed (bench/ppo_sweep.py)
+RUN_SEED = re.compile(r"-seed(\d+)$")
+
 
 def _plt():
     import matplotlib
@@ -132,8 +135,8 @@ def sweep_curves(rows: list[dict], path) -> Path:
     sweep (`bench/ppo_sweep.py`'s sweep.jsonl rows: run, reward, lr, episodes and per evaluation mode
     the mean over tasks), a panel per mode; each line starts at the base policy's row (episodes 0),
     dense solid, sparse dashed, a colour per learning rate and advantage norm (marked too), runs of
-    another fine-tuning seed (`...-seedS`) lighter; error bars are the paired standard error against the base
-    row, episode by episode."""
+    another fine-tuning seed (`...-seedS`) lighter; error bars are the paired standard error against
+    the base row, episode by episode."""
     plt = _plt()
     base = next((r for r in rows if r["run"] == "base"), None)
     modes = list((base or rows[0])["eval"])
@@ -157,7 +160,7 @@ def sweep_curves(rows: list[dict], path) -> Path:
             marker = {"batch": "^", "task": "s"}.get(norm(rs[0]), ".")
             x, y, se = zip(*pts, strict=True)
             # another fine-tuning seed of a run (`--train-seeds`): its colour and style, drawn lighter
-            extra = dict(alpha=0.45, lw=0.9) if re.search(r"-seed\d+$", name) else {}
+            extra = dict(alpha=0.45, lw=0.9) if RUN_SEED.search(name) else {}
             ax.errorbar(
                 x, y, yerr=se, fmt=style, marker=marker, ms=4, capsize=2, color=colour, label=name, **extra
             )

@@ -27,6 +27,7 @@ import json
 import os
 import platform
 import queue
+import re
 import shutil
 import subprocess
 import sys
@@ -312,7 +313,7 @@ def time_program(
             row["profile"] = {
                 "dir": str(profile_dir),
                 "traced_call_s": round(time.perf_counter() - t0, 3),
-                "summary": summarize_trace(profile_dir),
+                "summary": summarize_trace(profile_dir, op_names=hlo_op_names(compiled.as_text())),
             }
         except Exception as err:  # no profiler (e.g. CUPTI missing) must not lose the row
             row["profile"] = {"dir": str(profile_dir), "error": repr(err)[:1000]}
@@ -323,10 +324,39 @@ def time_program(
 # Profiles
 
 
-def summarize_trace(log_dir: str, top: int = 25) -> dict | None:
+_HLO_OP = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?op_name=\"([^\"]*)\"")
+
+
+def hlo_op_names(hlo_text: str) -> dict[str, str]:
+    """{instruction name: its JAX op_name} from a compiled module's HLO text (`compiled.as_text()`).
+
+    A trace's kernels carry only the instruction's name (`hlo_op`, e.g. `loop_fusion.12`); its
+    metadata's op_name holds the JAX path, `jax.named_scope`s included (`jit(run)/while/body/env_ik/
+    dot_general`). A fusion carries the metadata of the op it was built around."""
+    out = {}
+    for line in hlo_text.splitlines():
+        m = _HLO_OP.match(line)
+        if m:
+            out[m.group(1)] = m.group(2)
+    return out
+
+
+def _scope_name(part: str) -> str:
+    """A path component without JAX's transformation wrappers: `vmap(env_ik)` -> `env_ik`."""
+    while (m := re.fullmatch(r"(?:vmap|jvp|transpose|remat|checkpoint)\((.*)\)", part)) is not None:
+        part = m.group(1)
+    return part
+
+
+def summarize_trace(log_dir: str, top: int = 25, op_names: dict[str, str] | None = None) -> dict | None:
     """Where the time went in a jax.profiler trace (its perfetto_trace.json.gz): total duration by
     event name, for the device's timelines (GPU streams) and the host's, plus, where events carry an
-    XLA op annotation (`tf_op` / `long_name` / `hlo_op`), by its first path components."""
+    XLA op annotation (`tf_op` / `long_name` / `hlo_op`), by its first path components.
+
+    With `op_names` ({hlo_op: op_name}, `hlo_op_names`), also `device_by_scope` (and `host_by_scope`,
+    where the host ran the ops, as on the CPU, or launched them): the time under each component of the
+    op's JAX path, inclusive as in a flame graph (a kernel of `.../vmap(env_ik)/dot_general` counts for
+    `env_ik` and for each scope above it), and the time of events whose instruction was not found."""
     files = sorted(Path(log_dir).rglob("perfetto_trace.json.gz"), key=lambda p: p.stat().st_mtime)
     if not files:
         return None
@@ -346,6 +376,8 @@ def summarize_trace(log_dir: str, top: int = 25) -> dict | None:
     by_op = defaultdict(float)
     count = defaultdict(int)
     busy = defaultdict(float)
+    by_scope = {"device": defaultdict(float), "host": defaultdict(float)}
+    unmatched = defaultdict(float)
     for e in events:
         if e.get("ph") != "X" or "dur" not in e:
             continue
@@ -354,6 +386,15 @@ def summarize_trace(log_dir: str, top: int = 25) -> dict | None:
         dur = float(e["dur"])  # microseconds
         by_name[side][e.get("name", "?")] += dur
         count[(side, e.get("name", "?"))] += 1
+        hlo_op = (e.get("args") or {}).get("hlo_op")
+        # a CPU trace nests the ops of a loop's body inside the loop's own event: count them once
+        if op_names is not None and hlo_op and not re.match(r"(while|conditional|call)\b", str(hlo_op)):
+            path = op_names.get(str(hlo_op))
+            if path is None:
+                unmatched[side] += dur
+            else:
+                for part in {_scope_name(p) for p in path.split("/")} - {""}:
+                    by_scope[side][part] += dur
         if side == "device":
             busy[(proc, tname.get((e["pid"], e.get("tid")), ""))] += dur
             args = e.get("args") or {}
@@ -362,12 +403,17 @@ def summarize_trace(log_dir: str, top: int = 25) -> dict | None:
                 parts = [p for p in str(op).split("/") if p]
                 by_op["/".join(parts[:4])] += dur
 
-    def top_of(d, side=None):
-        items = sorted(d.items(), key=lambda kv: -kv[1])[:top]
+    def top_of(d, side=None, n=top):
+        items = sorted(d.items(), key=lambda kv: -kv[1])[:n]
         if side is None:
             return [{"name": k, "ms": round(v / 1e3, 3)} for k, v in items]
         return [{"name": k, "ms": round(v / 1e3, 3), "count": count[(side, k)]} for k, v in items]
 
+    scopes = {}
+    for side in ("device", "host") if op_names is not None else ():
+        if by_scope[side] or unmatched[side]:
+            scopes[f"{side}_by_scope"] = top_of(by_scope[side], None, 2 * top)
+            scopes[f"{side}_unmatched_ms"] = round(unmatched[side] / 1e3, 3)
     return {
         "file": str(files[-1]),
         "device_total_ms": round(sum(by_name["device"].values()) / 1e3, 3),
@@ -378,6 +424,7 @@ def summarize_trace(log_dir: str, top: int = 25) -> dict | None:
         "device_by_name": top_of(by_name["device"], "device"),
         "device_by_op_scope": top_of(by_op),
         "host_by_name": top_of(by_name["host"], "host")[:10],
+        **scopes,
     }
 
 

@@ -169,16 +169,18 @@ def make_train_iteration(
         # `rollout.rollout`, with each device stepping its slice of envs: the per-env keys are split
         # from k_roll for the whole batch (as `rollout.rollout` does), whatever the device count.
         env_keys = jax.random.split(k_roll, cfg.num_envs)
-        eps = parallel.map_envs(one_env, mesh)(state.params, env_keys, scenes, codes[idx], task, phrasing)
+        with jax.named_scope("rollout"):
+            eps = parallel.map_envs(one_env, mesh)(state.params, env_keys, scenes, codes[idx], task, phrasing)
         eps = shard(eps)
         # [B, T+1, d]; a diverged episode's frames are frozen at its last finite state, and this
         # zeroes what is non-finite anyway (a reset that failed), so no NaN reaches a gradient
         obs_all = tuple(
             jnp.where(jnp.isfinite(x), x, 0.0) for x in (eps.robot_obs, eps.scene_obs, eps.layout)
         )
-        values = models.value_apply(
-            state.value_params, shard(models.PolicyInput.flatten_frames(table[phrasing], *obs_all)), mcfg
-        )
+        with jax.named_scope("value_scoring"):  # the scopes name the ops in a profile
+            values = models.value_apply(
+                state.value_params, shard(models.PolicyInput.flatten_frames(table[phrasing], *obs_all)), mcfg
+            )
         values = values.reshape(cfg.num_envs, cfg.horizon + 1)
         adv, rew = jax.vmap(
             lambda v, m, s: rewards.episode_advantages(
@@ -226,9 +228,10 @@ def make_train_iteration(
 
             return jax.lax.scan(minibatch, (params, opt_state), perm)
 
-        (params, opt_state), (loss, kl, clip) = jax.lax.scan(
-            epoch, (state.params, state.opt_state), jax.random.split(k_ppo, cfg.epochs)
-        )
+        with jax.named_scope("ppo_update"):
+            (params, opt_state), (loss, kl, clip) = jax.lax.scan(
+                epoch, (state.params, state.opt_state), jax.random.split(k_ppo, cfg.epochs)
+            )
         valid_states = eps.valid.sum()
         k = max(1, min(EXAMPLES, cfg.num_envs // 2))
         examples = jnp.concatenate([jnp.argsort(~eps.success)[:k], jnp.argsort(eps.success)[:k]])

@@ -159,12 +159,15 @@ def episode(
         t, k = inp
         begin = t == settle_steps
         state, pcarry, start_info = _begin(begin, init, k_init, task_id, state, pcarry, start_info)
-        action, pcarry_next = act(k, task_id, phrasing_id, state, pcarry)
+        with jax.named_scope("policy"):  # these scopes name the ops in a profile
+            action, pcarry_next = act(k, task_id, phrasing_id, state, pcarry)
         nxt = env.step(state, settling_action(env, t < settle_steps, perturb(k, action, exec_noise)))
-        ok = rules.success(task_id, start_info, nxt.info) & ~nxt.diverged & (t >= settle_steps)
+        with jax.named_scope("task_rules"):
+            ok = rules.success(task_id, start_info, nxt.info) & ~nxt.diverged & (t >= settle_steps)
         live = ~done
-        state = where_state(live, nxt, state)
-        pcarry = tree_where(live, pcarry_next, pcarry)
+        with jax.named_scope("episode_end"):
+            state = where_state(live, nxt, state)
+            pcarry = tree_where(live, pcarry_next, pcarry)
         out = (state.obs, action, live, live & ok)
         return (state, pcarry, start_info, done | ok), out
 

@@ -81,6 +81,32 @@ def test_svg_plot_is_valid(tmp_path):
     assert out.read_text().count("<polyline") == 1  # physics has 3 sizes; the others one point each
 
 
+def test_profile_attributes_time_to_named_scopes(tmp_path):
+    """A traced call's ops are summed under the `jax.named_scope`s of their JAX path, by instruction name
+    through the compiled HLO's metadata (on the CPU the host runs them)."""
+    import jax
+    import jax.numpy as jnp
+
+    def f(x):
+        with jax.named_scope("scope_a"):
+            y = jnp.sin(x) @ x.T
+        with jax.named_scope("scope_b"):
+            y = jax.lax.fori_loop(0, 3, lambda i, a: jnp.tanh(a @ a), y)
+        return y.sum()
+
+    fn = jax.jit(jax.vmap(f))
+    x = jnp.ones((4, 32, 32))
+    names = benchlib.hlo_op_names(fn.lower(x).compile().as_text())
+    assert any("vmap(scope_a)" in path for path in names.values())
+    row = benchlib.time_program(fn, (x,), count=lambda out: 4, reps=1, profile_dir=str(tmp_path))
+    summary = row["profile"]["summary"]
+    scopes = {r["name"]: r["ms"] for r in summary["host_by_scope"]}
+    assert scopes["scope_a"] > 0 and scopes["scope_b"] > 0
+    # inclusive: the jit's own scope holds both, each op once (a loop's event is not added to its body's)
+    assert scopes["scope_a"] + scopes["scope_b"] <= scopes["jit(f)"] + 1e-6
+    assert benchlib._scope_name("vmap(vmap(env_ik))") == "env_ik"
+
+
 def test_runner_gates_orders_and_skips(tmp_path):
     """Jobs compile together, then run one at a time in order; after the deadline they are skipped."""
     script = tmp_path / "job.py"

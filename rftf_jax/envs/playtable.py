@@ -566,7 +566,8 @@ class PlaytableEnv:
             lead = lead * jnp.minimum(1.0, cfg.max_lead / (jnp.linalg.norm(lead) + 1e-9))
             target_pos = jnp.clip(tcp + lead, jnp.asarray(cfg.workspace_lo), jnp.asarray(cfg.workspace_hi))
             target_euler = state.target_euler + cfg.rot_scale * action[3:6]
-            q_target = q + self._ik(m, d, target_pos, target_euler)
+            with jax.named_scope("env_ik"):
+                q_target = q + self._ik(m, d, target_pos, target_euler)
         else:
             target_pos, target_euler = state.target_pos, state.target_euler
             q_target = d.ctrl[:7] + cfg.joint_scale * action[:7]
@@ -574,10 +575,14 @@ class PlaytableEnv:
         finger = jnp.where(gripper > 0.0, FINGER_OPEN, 0.0)
         d = d.replace(ctrl=jnp.concatenate([q_target, finger[None]]))
 
-        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(m, x), d)
+        # The named scopes tag the compiled program's ops, so that a profile can say how the step's
+        # time splits (`bench/pipeline.py --profile`).
+        with jax.named_scope("env_physics"):
+            d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(m, x), d)
         # mjx.step leaves kinematics at the start of its last substep; refresh them so that the
         # observation, the task info and the next IK step agree with qpos.
-        d = mjx.com_pos(m, mjx.kinematics(m, d))
+        with jax.named_scope("env_refresh"):
+            d = mjx.com_pos(m, mjx.kinematics(m, d))
 
         button = d.qpos[self._fixture_qadr[2]]
         pressed = ~state.button_latched & (button >= BUTTON_MIDDLE)
@@ -587,10 +592,12 @@ class PlaytableEnv:
         if cfg.action_mode == "joint":
             target_pos = d.site_xpos[self._tcp_site]
             target_euler = controller.mat_to_euler(d.site_xmat[self._tcp_site].reshape(3, 3))
-        info = self._info(d, led, bulb)
+        with jax.named_scope("env_info_obs"):
+            info = self._info(d, led, bulb)
+            obs = self._obs(d, info, gripper)
         nxt = state.replace(
             data=d,
-            obs=self._obs(d, info, gripper),
+            obs=obs,
             info=info,
             target_pos=target_pos,
             target_euler=target_euler,
@@ -603,11 +610,12 @@ class PlaytableEnv:
         # values and gradients. It is frozen instead at its last finite state and flagged; its
         # episode counts as a failure (`rollout`, `evaluate`), demonstrations drop it and
         # fine-tuning leaves it out of the loss.
-        checked = (d.qpos, d.qvel, *jax.tree.leaves(nxt.obs))
-        finite = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in checked]))
-        bad = state.diverged | ~finite
-        frozen = state.replace(step=state.step + 1, diverged=jnp.bool_(True))
-        return where_state(bad, frozen, nxt)
+        with jax.named_scope("env_divergence"):
+            checked = (d.qpos, d.qvel, *jax.tree.leaves(nxt.obs))
+            finite = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in checked]))
+            bad = state.diverged | ~finite
+            frozen = state.replace(step=state.step + 1, diverged=jnp.bool_(True))
+            return where_state(bad, frozen, nxt)
 
     def _ik(self, m: mjx.Model, d: mjx.Data, target_pos, target_euler) -> jax.Array:
         """[7] joint displacement toward the target pose by damped least squares on MJX's Jacobian,

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Where a control step's time goes on the GPU machine ($OUT set): bench/pipeline.py traces one more
+# call of the env rollout (random actions) and of the full iteration, and sums the device time under
+# the named scopes of the step (env_ik, env_physics, env_refresh, env_info_obs, env_divergence,
+# task_rules, episode_end, policy; value_scoring, ppo_update in the iteration):
+#   N=4096 T=25 bash scripts/gpu_profile.sh
+# Writes $OUT/profile.json and, when under 15 MB, each benchmark's perfetto trace (ui.perfetto.dev).
+set -uo pipefail
+export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1
+prof=/tmp/rftf_profile
+timeout "${LIMIT:-300}" python bench/pipeline.py --what "${WHAT:-env,iteration}" --num-envs "${N:-4096}" \
+  --horizon "${T:-25}" --reps 1 --profile "$prof" --out "$OUT/profile.json" 2>&1 | tail -n 5
+echo "profile exit ${PIPESTATUS[0]}"
+for d in "$prof"/*/; do
+  f=$(find "$d" -name perfetto_trace.json.gz | head -n 1)
+  [ -n "$f" ] && [ "$(stat -c %s "$f")" -lt 15000000 ] && cp "$f" "$OUT/trace_$(basename "$d").json.gz"
+done
+python - "$OUT/profile.json" <<'PY'
+import json, sys
+for row in json.load(open(sys.argv[1]))["rows"]:
+    s = (row.get("profile") or {}).get("summary") or {}
+    print(row["what"], row.get("env_steps_per_s"), "device", s.get("device_total_ms"), "ms, unmatched",
+          s.get("device_unmatched_ms"))
+    for r in (s.get("device_by_scope") or s.get("host_by_scope") or [])[:24]:
+        print(f"  {r['name']:<40} {r['ms']:>10.1f} ms")
+PY

@@ -332,12 +332,17 @@ def hlo_op_names(hlo_text: str) -> dict[str, str]:
 
     A trace's kernels carry only the instruction's name (`hlo_op`, e.g. `loop_fusion.12`); its
     metadata's op_name holds the JAX path, `jax.named_scope`s included (`jit(run)/while/body/env_ik/
-    dot_general`). A fusion carries the metadata of the op it was built around."""
+    dot_general`). A fusion carries the metadata of the op it was built around. On a GPU, kernels run
+    inside a CUDA graph have the graph's `command_buffer_N` as their `hlo_op` and the fusion's name
+    with `_` for `.` as their event name (`loop_fusion_12`, session 35's H200 trace), so each name is
+    also keyed that way."""
     out = {}
     for line in hlo_text.splitlines():
         m = _HLO_OP.match(line)
         if m:
             out[m.group(1)] = m.group(2)
+    for name, path in list(out.items()):
+        out.setdefault(re.sub(r"[.\-]", "_", name), path)
     return out
 
 
@@ -389,7 +394,7 @@ def summarize_trace(log_dir: str, top: int = 25, op_names: dict[str, str] | None
         hlo_op = (e.get("args") or {}).get("hlo_op")
         # a CPU trace nests the ops of a loop's body inside the loop's own event: count them once
         if op_names is not None and hlo_op and not re.match(r"(while|conditional|call)\b", str(hlo_op)):
-            path = op_names.get(str(hlo_op))
+            path = op_names.get(str(e.get("name"))) or op_names.get(str(hlo_op))
             if path is None:
                 unmatched[side] += dur
             else:

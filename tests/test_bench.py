@@ -107,6 +107,92 @@ def test_profile_attributes_time_to_named_scopes(tmp_path):
     assert benchlib._scope_name("vmap(vmap(env_ik))") == "env_ik"
 
 
+def test_profile_names_gpu_kernels_inside_cuda_graphs(tmp_path):
+    """On a GPU a kernel inside a CUDA graph has the graph as its hlo_op and the fusion's name, dots as
+    underscores, as its event name; a custom call (cusolver) keeps its instruction as hlo_op."""
+    import gzip
+
+    hlo = textwrap.dedent(
+        """
+        %loop_add_fusion.12 = f32[8]{0} fusion(%p), kind=kLoop, metadata={op_name="jit(run)/vmap(env_ik)/add"}
+        ROOT %cholesky.3 = f32[8,8]{1,0} custom-call(%q), metadata={op_name="jit(run)/env_physics/chol" a=3}
+        """
+    )
+    names = benchlib.hlo_op_names(hlo)
+    assert names["loop_add_fusion.12"] == names["loop_add_fusion_12"] == "jit(run)/vmap(env_ik)/add"
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}}]
+    kernels = [
+        ("loop_add_fusion_12", "command_buffer_4", 3.0),
+        ("potrf_kernel", "cholesky.3", 5.0),
+        ("input_reduce_fusion_9", "command_buffer_4", 2.0),  # not in the module: unmatched
+    ]
+    events = meta + [
+        {"ph": "X", "pid": 1, "tid": 7, "ts": i, "dur": d, "name": n, "args": {"hlo_op": op}}
+        for i, (n, op, d) in enumerate(kernels)
+    ]
+    with gzip.open(tmp_path / "perfetto_trace.json.gz", "wt") as f:
+        json.dump({"traceEvents": events}, f)
+    summary = benchlib.summarize_trace(str(tmp_path), op_names=names)
+    scopes = {r["name"]: r["ms"] for r in summary["device_by_scope"]}
+    assert scopes == {
+        "jit(run)": 0.008,
+        "env_ik": 0.003,
+        "add": 0.003,
+        "env_physics": 0.005,
+        "chol": 0.005,
+    }
+    assert summary["device_unmatched_ms"] == 0.002
+
+
+def test_trace_steps_splits_control_steps_substeps_and_solver_iterations(tmp_path):
+    """A made-up timeline of 2 control steps of 2 substeps, the solver's loop checked 3 and 2 times."""
+    import gzip
+
+    import trace_steps
+
+    def launch(op, dur, kernels=1):
+        return [(op, dur / kernels, node) for node in range(kernels)]
+
+    def substep(checks):
+        out = launch("cb_start", 10.0, kernels=2)
+        for _ in range(checks):
+            out += launch("while.1", 1.0) + launch("cb_iter", 4.0, kernels=2)
+        return out + launch("cb_end", 2.0)
+
+    step = launch("cb_step", 3.0) + launch("lu.1", 1.0) + substep(3) + substep(2) + launch("cb_after", 5.0)
+    events, t = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}}], 0.0
+    for op, dur, node in step + step:
+        args = {"hlo_op": op, **({"cuda_graph_node_id": str(node)} if op.startswith("cb") else {})}
+        events.append({"ph": "X", "pid": 1, "tid": 1, "ts": t, "dur": dur, "name": op, "args": args})
+        t += dur + 0.5  # a gap after every kernel
+    path = tmp_path / "perfetto_trace.json.gz"
+    with gzip.open(path, "wt") as f:
+        json.dump({"traceEvents": events}, f)
+    segs = trace_steps.segments(trace_steps.load_gpu_events(str(path)))
+    assert [s["op"] for s in segs[:4]] == ["cb_step", "lu.1", "cb_start", "while.1"]
+    assert segs[2]["kernels"] == 2  # one graph launch of two kernels
+    out = trace_steps.split(segs, "cb_step", "cb_start", "cb_end", "while.1")
+    assert (out["control_steps"], out["substeps"]) == (2, 4)
+    assert out["solver_iterations"]["histogram"] == {"1": 2, "2": 2}
+    shares = out["share_of_span"]
+    assert abs(shares["before_physics"] + shares["physics"] + shares["after_physics"] - 1.0) < 1e-3
+    assert shares["physics"] > 0.8 and out["kernels_per_control_step"]["after"] == 1
+    with pytest.raises(SystemExit, match="no launch"):
+        trace_steps.split(segs, "cb_missing", "cb_start", "cb_end", "while.1")
+
+
+def test_solver_iters_counts_each_drive(tmp_path):
+    import solver_iters
+
+    out = tmp_path / "s.json"
+    solver_iters.main(["--batch", "2", "--control-steps", "2", "--impl", "warp", "--out", str(out)])
+    r = json.loads(out.read_text())
+    cap = r["settings"]["iterations"]
+    for drive in ("hold_first", "hold_next", "random"):
+        st = r[drive]
+        assert 1.0 <= st["mean_per_env"] <= st["mean_of_batch_max"] <= st["max"] <= cap
+
+
 def test_runner_gates_orders_and_skips(tmp_path):
     """Jobs compile together, then run one at a time in order; after the deadline they are skipped."""
     script = tmp_path / "job.py"

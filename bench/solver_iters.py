@@ -20,6 +20,8 @@ tolerances, but not the same arithmetic: in session 35 (64 envs, 2-core CPU) nat
 converged in 1.0-1.1 iterations a step in every drive, at most 2, where MJX's JAX implementation
 (float32) ran 4.4 on average on the H200 (a third of the substeps at the cap of 6), its line search at
 its cap of 8 every time. So the counts here say what the physics asks for, not what MJX spends.
+MJX's JAX implementation leaves `mjx.Data.solver_niter` at 0 (session 35, CPU), so its own count is
+read off a GPU trace instead (`bench/trace_steps.py`).
 """
 
 from __future__ import annotations
@@ -55,11 +57,13 @@ def run(m, states: np.ndarray, drive, control_steps: int, n_sub: int, rng) -> tu
     return iters, out
 
 
-def stats(iters: np.ndarray) -> dict:
+def stats(iters: np.ndarray, cap: int) -> dict:
+    """Iterations [steps, B]: the mean per env and step, the mean of each step's batch maximum (what
+    a vmapped solver runs), and the share of steps whose batch maximum is the cap."""
     return {
         "mean_per_env": round(float(iters.mean()), 3),
         "mean_of_batch_max": round(float(iters.max(axis=1).mean()), 3),
-        "share_of_steps_at_cap": round(float((iters.max(axis=1) >= iters.max()).mean()), 3),
+        "share_of_steps_at_cap": round(float((iters.max(axis=1) >= cap).mean()), 3),
         "max": int(iters.max()),
     }
 
@@ -114,11 +118,11 @@ def main(argv=None) -> int:
             "ls_iterations": int(m.opt.ls_iterations),
             "tolerance": float(m.opt.tolerance),
         },
-        "hold_first": stats(h1),
-        "hold_next": stats(h2),
-        "random": stats(r1),
+        "hold_first": stats(h1, m.opt.iterations),
+        "hold_next": stats(h2, m.opt.iterations),
+        "random": stats(r1, m.opt.iterations),
     }
-    print(json.dumps({k: result[k] for k in ("settings", "hold_first", "hold_next", "random")}, indent=1))
+    print(json.dumps({k: v for k, v in result.items() if k != "meta"}, indent=1))
     if args.out:
         benchlib.write_json(args.out, result)
     return 0

@@ -77,17 +77,25 @@ def bench_mjx(impl: str, batch: int, steps: int, reps: int, seed: int, caps: boo
     }
 
 
+def native_states(m: mujoco.MjModel, data, spec: int) -> np.ndarray:
+    """[B, mj_stateSize(m, spec)]: the batched mjx.Data's qpos, qvel, mocap_pos and ctrl as native
+    MuJoCo states of `spec` (ctrl is kept only where `spec` holds it, e.g. mjSTATE_INTEGRATION)."""
+    d = mujoco.MjData(m)
+    fields = ("qpos", "qvel", "mocap_pos", "ctrl")
+    arrays = [np.asarray(getattr(data, f), np.float64) for f in fields]
+    out = np.empty((arrays[0].shape[0], mujoco.mj_stateSize(m, spec)))
+    for i in range(len(out)):
+        for f, a in zip(fields, arrays, strict=True):
+            getattr(d, f)[:] = a[i]
+        mujoco.mj_getState(m, d, out[i], spec)
+    return out
+
+
 def bench_native(batch: int, steps: int, reps: int, seed: int, nthread: int) -> dict:
     env = make_env("D", impl="jax")
     ids, data = initial_states(env, batch, seed)
     m = env.mj_model_for("D")
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    d = mujoco.MjData(m)
-    state0 = np.empty((batch, mujoco.mj_stateSize(m, spec)))
-    qpos, qvel, mocap = (np.asarray(x, np.float64) for x in (data.qpos, data.qvel, data.mocap_pos))
-    for i in range(batch):
-        d.qpos[:], d.qvel[:], d.mocap_pos[:] = qpos[i], qvel[i], mocap[i]
-        mujoco.mj_getState(m, d, state0[i], spec)
+    state0 = native_states(m, data, mujoco.mjtState.mjSTATE_FULLPHYSICS)
     control = np.repeat(np.asarray(data.ctrl, np.float64)[:, None], steps, axis=1)
     datas = [mujoco.MjData(m) for _ in range(nthread)]
     times = []

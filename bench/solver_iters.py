@@ -38,22 +38,24 @@ import physics
 from rftf_jax.envs import make_env
 from rftf_jax.envs.playtable import FINGER_OPEN, JOINT_SPEED
 
+# the physics with ctrl: `hold` keeps each env's own controls from its state
+SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
 
 def run(m, states: np.ndarray, drive, control_steps: int, n_sub: int, rng) -> tuple[np.ndarray, np.ndarray]:
     """Step every env `control_steps` x `n_sub` times; `drive(d, rng)` sets ctrl before each control
     step. Returns (iterations [steps, B], the final states)."""
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     d = mujoco.MjData(m)
     iters = np.zeros((control_steps * n_sub, len(states)), np.int32)
     out = np.empty_like(states)
     for b, s in enumerate(states):
-        mujoco.mj_setState(m, d, s, spec)
+        mujoco.mj_setState(m, d, s, SPEC)
         for c in range(control_steps):
             drive(d, rng)
             for k in range(n_sub):
                 mujoco.mj_step(m, d)
                 iters[c * n_sub + k, b] = d.solver_niter[0]
-        mujoco.mj_getState(m, d, out[b], spec)
+        mujoco.mj_getState(m, d, out[b], SPEC)
     return iters, out
 
 
@@ -81,14 +83,8 @@ def main(argv=None) -> int:
     env = make_env("D", impl=args.impl)
     _, data = physics.initial_states(env, args.batch, args.seed)
     m = env.mj_model_for("D")
-    n_sub, spec = env.n_substeps, mujoco.mjtState.mjSTATE_FULLPHYSICS
-    d = mujoco.MjData(m)
-    states = np.empty((args.batch, mujoco.mj_stateSize(m, spec)))
-    ctrl0 = np.asarray(data.ctrl, np.float64)
-    for b in range(args.batch):
-        d.qpos[:], d.qvel[:] = np.asarray(data.qpos[b]), np.asarray(data.qvel[b])
-        d.mocap_pos[:], d.ctrl[:] = np.asarray(data.mocap_pos[b]), ctrl0[b]
-        mujoco.mj_getState(m, d, states[b], spec)
+    n_sub = env.n_substeps
+    states = physics.native_states(m, data, SPEC)
 
     arm = np.asarray(env._arm_qadr)
     lo, hi = np.asarray(env._joint_lo), np.asarray(env._joint_hi)

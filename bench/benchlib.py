@@ -391,7 +391,8 @@ def summarize_trace(log_dir: str, top: int = 25, op_names: dict[str, str] | None
         dur = float(e["dur"])  # microseconds
         by_name[side][e.get("name", "?")] += dur
         count[(side, e.get("name", "?"))] += 1
-        hlo_op = (e.get("args") or {}).get("hlo_op")
+        args = e.get("args") or {}
+        hlo_op = args.get("hlo_op")
         # a CPU trace nests the ops of a loop's body inside the loop's own event: count them once
         if op_names is not None and hlo_op and not re.match(r"(while|conditional|call)\b", str(hlo_op)):
             path = op_names.get(str(e.get("name"))) or op_names.get(str(hlo_op))
@@ -402,7 +403,6 @@ def summarize_trace(log_dir: str, top: int = 25, op_names: dict[str, str] | None
                     by_scope[side][part] += dur
         if side == "device":
             busy[(proc, tname.get((e["pid"], e.get("tid")), ""))] += dur
-            args = e.get("args") or {}
             op = args.get("tf_op") or args.get("long_name") or args.get("hlo_op")
             if op:
                 parts = [p for p in str(op).split("/") if p]

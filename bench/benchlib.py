@@ -104,6 +104,29 @@ def check_scenes(parser, scenes: str) -> None:
         parser.error(f"--scenes must be letters of {layouts.SCENES}, got {scenes!r}")
 
 
+SOLVER_FLAGS = {
+    "solver_iterations": (int, "EnvConfig.solver_iterations: Newton iterations a substep (XML: 6)"),
+    "ls_iterations": (int, "EnvConfig.ls_iterations: line-search steps an iteration (XML: 8)"),
+    "solver_tolerance": (float, "EnvConfig.solver_tolerance (XML: 1e-8)"),
+}
+
+
+def add_solver_args(parser) -> None:
+    """--solver-iterations, --ls-iterations, --solver-tolerance: the env's solver options."""
+    for name, (kind, text) in SOLVER_FLAGS.items():
+        parser.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None, help=text)
+
+
+def solver_overrides(args) -> dict:
+    """The EnvConfig fields the solver flags set (those given)."""
+    return {k: getattr(args, k) for k in SOLVER_FLAGS if getattr(args, k) is not None}
+
+
+def solver_argv(args) -> list[str]:
+    """The solver flags given, as argv (for a benchmark's subprocesses)."""
+    return [x for k, v in solver_overrides(args).items() for x in (f"--{k.replace('_', '-')}", str(v))]
+
+
 def _version(mod: str):
     try:
         from importlib.metadata import version

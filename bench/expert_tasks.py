@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-caps", action="store_true", help="JAX implementation without the XML's contact caps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
+    benchlib.add_solver_args(p)
     args = p.parse_args(argv)
     t_start = time.perf_counter()
 
@@ -60,7 +61,7 @@ def main(argv=None) -> int:
     ]
     setups = [jnp.concatenate(x) for x in zip(*parts, strict=True)]
     scene_ids, codes, tasks, lengths, phrasings = evaluate.single_task_chains(*setups)
-    cfg = EnvConfig(contact_caps=not args.no_caps)
+    cfg = EnvConfig(contact_caps=not args.no_caps, **benchlib.solver_overrides(args))
     if args.ik_limit_passes is not None:
         cfg = dataclasses.replace(cfg, ik_limit_passes=args.ik_limit_passes)
     env = make_env(args.scenes, impl=args.impl, config=cfg, batch=scene_ids.shape[0])
@@ -95,6 +96,7 @@ def main(argv=None) -> int:
             "scenes": args.scenes,
             "max_steps": args.max_steps,
             "contact_caps": not args.no_caps,
+            "solver": {k: getattr(env.mj_model.opt, k) for k in ("iterations", "ls_iterations", "tolerance")},
         },
         "seed": args.seed,
         "run_s_with_compile": round(run_s, 1),

@@ -81,13 +81,19 @@ class Ctx:
 
 
 def make_ctx(
-    scenes: str = "ABCD", impl: str | None = None, tiny: bool = False, checkpoint=None, seed=0, batch=None
+    scenes: str = "ABCD",
+    impl: str | None = None,
+    tiny: bool = False,
+    checkpoint=None,
+    seed=0,
+    batch=None,
+    env_overrides: dict | None = None,
 ):
     from rftf_jax import models
-    from rftf_jax.envs import PlaytableEnv, make_env
+    from rftf_jax.envs import EnvConfig, PlaytableEnv, make_env
     from rftf_jax.tasks import instructions, symbolic
 
-    env = make_env(scenes, impl=impl, batch=batch)
+    env = make_env(scenes, impl=impl, config=EnvConfig(**(env_overrides or {})), batch=batch)
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     if checkpoint:
         from rftf_jax import bc
@@ -363,7 +369,7 @@ def common_argv(args) -> list[str]:
             out += [f"--{flag.replace('_', '-')}", str(v)]
     if args.tiny:
         out.append("--tiny")
-    return out
+    return out + benchlib.solver_argv(args)
 
 
 def job(what: str, num_envs: int, horizon: int, extra_argv: list[str], tmp_dir: str, tag: str = ""):
@@ -436,6 +442,7 @@ def main(argv=None) -> int:
     p.add_argument("--isolate", action="store_true", help="a process each, one after another")
     p.add_argument("--deadline", type=float, default=None, help="runner: start no job after this (s)")
     p.add_argument("--out", default=None)
+    benchlib.add_solver_args(p)
     args = p.parse_args(argv)
     whats = (args.what or ",".join(WHATS)).split(",")
     for w in whats:
@@ -451,7 +458,15 @@ def main(argv=None) -> int:
             )
             result = merge(jobs, statuses, args.parallel_compile)
     else:
-        ctx = make_ctx(args.scenes, args.impl, args.tiny, args.checkpoint, args.seed, batch=max(sizes))
+        ctx = make_ctx(
+            args.scenes,
+            args.impl,
+            args.tiny,
+            args.checkpoint,
+            args.seed,
+            batch=max(sizes),
+            env_overrides=benchlib.solver_overrides(args),
+        )
         opts = vars(args)
         result = {
             "benchmark": "pipeline",

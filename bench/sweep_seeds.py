@@ -10,8 +10,9 @@ row's `train_seed` (rows written before that key: the sweep's `--seed`, `--defau
 evaluation mode it gives, per training seed, each run's success and its paired difference from the
 base (per episode, mean +- standard error), and the pair's difference (first minus second); then
 over the seeds the mean, the standard deviation between seeds and the standard error of the mean
-from that spread. Two sweeps' base rows (the same checkpoint and setups, perhaps another machine)
-are averaged per episode; their disagreement is reported.
+from that spread. Each run is also reported over all its seeds (`by_run`), those without the other
+run's row of the same seed included. Two sweeps' base rows (the same checkpoint and setups, perhaps
+another machine) are averaged per episode; their disagreement is reported.
 """
 
 from __future__ import annotations
@@ -89,7 +90,18 @@ def report(rows: list[dict], episodes: int, first: str, second: str) -> dict:
                 f"{second} - base": paired(b, base_eps),
                 "difference": paired(a, b),
             })  # fmt: skip
+        # each run over all its seeds, paired with the other run or not
+        by_run = {}
+        for run in (first, second):
+            runs = [(s, at[(name, s)]["eval"][m]["success"]) for (name, s) in sorted(at) if name == run]
+            by_run[run] = {
+                "seeds": [s for s, _ in runs],
+                "success": [100 * float(np.mean(a)) for _, a in runs],
+                "minus_base": [paired(a, base_eps) for _, a in runs],
+            }
+            by_run[run]["over_seeds"] = spread([d[0] for d in by_run[run]["minus_base"]])
         out["modes"][m] = {
+            "by_run": by_run,
             "base": 100 * float(base_eps.mean()),
             "base_rows": [100 * float(np.mean(b["eval"][m]["success"])) for b in bases],
             "per_seed": per_seed,
@@ -119,6 +131,12 @@ def print_table(rep: dict) -> None:
         cells = [f"{o[first]['mean']:.1f}", f"{o[second]['mean']:.1f}"]
         cells += [f"{o[k]['mean']:+.1f} (std {o[k]['std']:.1f})" for k in diffs]
         print(f"| mean of {len(r['per_seed'])} | " + " | ".join(cells) + " |")
+        for run, b in r["by_run"].items():
+            if len(b["seeds"]) > len(r["per_seed"]):
+                o = b["over_seeds"]
+                each = ", ".join(f"{x:.1f}" for x in b["success"])
+                o_txt = f"minus base {o['mean']:+.1f} (std {o['std']:.1f})"
+                print(f"{run} alone, seeds {b['seeds']}: {each}; {o_txt}")
 
 
 def main(argv=None) -> int:

@@ -509,7 +509,13 @@ def test_sweep_seeds_pairs_runs_within_each_training_seed(tmp_path, capsys):
     assert s1["dense - base"][0] == pytest.approx(100 * (1 - 0.625))
     o = g["over_seeds"]["difference"]
     assert o["mean"] == pytest.approx(25.0) and o["std"] == pytest.approx(0.0) and o["n"] == 2
-    assert "| 1 | 100.0 | 75.0 |" in capsys.readouterr().out
+    d = g["by_run"]["dense"]  # dense alone: seed 2 has no sparse row but counts here
+    assert d["seeds"] == [0, 1, 2] and d["success"] == [75.0, 100.0, 100.0]
+    # minus the pooled base [0, 0.5, 1, 1]: 12.5, 37.5, 37.5 points
+    assert d["over_seeds"]["mean"] == pytest.approx((12.5 + 37.5 + 37.5) / 3) and d["over_seeds"]["n"] == 3
+    assert g["by_run"]["sparse"]["seeds"] == [0, 1]
+    printed = capsys.readouterr().out
+    assert "| 1 | 100.0 | 75.0 |" in printed and "dense alone, seeds [0, 1, 2]" in printed
     with pytest.raises(SystemExit):  # no seed with both runs there
         sweep_seeds.main([*argv[:2], "--episodes", "2", "--pair", "dense", "sparse"])
     with pytest.raises(SystemExit):  # the same seed's run twice

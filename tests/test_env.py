@@ -391,6 +391,27 @@ def test_warp_batches_beyond_the_contact_buffer_are_refused():
     make_env("D", impl="warp", config=EnvConfig(warp_max_envs=2), batch=3).check_batch(3)
 
 
+def test_solver_options_override_the_xml_and_leave_stamps_alone():
+    """EnvConfig's solver fields reach the MJX model and the native ones; unset, they keep the XML's
+    and stay out of saved configs (runs stamped before the fields existed still match)."""
+    from rftf_jax import checkpoint
+    from rftf_jax.envs import EnvConfig
+    from rftf_jax.envs.playtable import load_mj_model
+
+    xml = load_mj_model().opt
+    assert (xml.iterations, xml.ls_iterations, xml.tolerance) == (6, 8, 1e-8)
+    env = make_env("D", impl="jax", config=EnvConfig(ls_iterations=4, solver_tolerance=1e-6))
+    for opt in (env.mj_model.opt, env.mj_model_for("D").opt):
+        assert (opt.iterations, opt.ls_iterations, opt.tolerance) == (6, 4, 1e-6)
+    assert int(env._mjx_model.opt.ls_iterations) == 4
+    assert set(checkpoint.config_fields(EnvConfig())).isdisjoint(
+        {"solver_iterations", "ls_iterations", "solver_tolerance"}
+    )
+    assert checkpoint.config_fields(EnvConfig(solver_iterations=3))["solver_iterations"] == 3
+    with pytest.raises(ValueError, match="ls_iterations must be positive"):
+        EnvConfig(ls_iterations=0).solver_options(load_mj_model())
+
+
 def test_replay_puts_the_recorded_frame_back(env, start):
     """`replay.frame_qpos` turns a frame's observations into a native MuJoCo state of its scene that
     reproduces them: the tcp, the blocks' positions and orientations, the fixtures (the kinematic

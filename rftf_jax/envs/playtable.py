@@ -101,6 +101,10 @@ class EnvConfig:
         False removes them, for benchmarks that measure what they save.
       warp_max_envs: the largest batch one vmapped Warp call may hold (Warp sizes its contact buffer
         for the whole batch: 32 contacts an env); larger batches silently lose contacts.
+      solver_iterations, ls_iterations, solver_tolerance: the constraint solver's `opt.iterations`,
+        `opt.ls_iterations` and `opt.tolerance` instead of the XML's (6, 8, 1e-8); None keeps the
+        XML's. For measuring what the solver costs (bench/solver_settings.py): the expert's programs
+        and the demonstrations were made with the XML's.
     """
 
     control_hz: float = 30.0
@@ -116,6 +120,22 @@ class EnvConfig:
     workspace_hi: tuple[float, float, float] = (0.5, 0.25, 0.85)
     contact_caps: bool = True
     warp_max_envs: int = 64
+    solver_iterations: int | None = dataclasses.field(default=None, metadata={"new_field": True})
+    ls_iterations: int | None = dataclasses.field(default=None, metadata={"new_field": True})
+    solver_tolerance: float | None = dataclasses.field(default=None, metadata={"new_field": True})
+
+    def solver_options(self, m: mujoco.MjModel) -> mujoco.MjModel:
+        """Sets `m`'s solver options this config overrides (in place) and returns `m`."""
+        for name, value in (
+            ("iterations", self.solver_iterations),
+            ("ls_iterations", self.ls_iterations),
+            ("tolerance", self.solver_tolerance),
+        ):
+            if value is not None:
+                if value <= 0:
+                    raise ValueError(f"EnvConfig's solver {name} must be positive, got {value}")
+                setattr(m.opt, name, value)
+        return m
 
     def for_batch(self, n: int) -> EnvConfig:
         """This config with room for `n` envs in one vmapped Warp batch (MJX Warp sizes its contact
@@ -278,7 +298,7 @@ class PlaytableEnv:
             raise ValueError(f"action_mode must be 'cartesian' or 'joint', got {self.config.action_mode!r}")
         self.action_size = 7 if self.config.action_mode == "cartesian" else 8
 
-        m = load_mj_model()
+        m = self.config.solver_options(load_mj_model())
         if not self.config.contact_caps:
             m.numeric_data[:] = -1
         self._mj_model = m
@@ -377,7 +397,7 @@ class PlaytableEnv:
     def mj_model_for(self, scene: str) -> mujoco.MjModel:
         """A plain `mujoco.MjModel` with one scene's layout, for native MuJoCo checks and rendering."""
         lay = layouts.layout(scene)
-        m = load_mj_model()
+        m = self.config.solver_options(load_mj_model())
         mocap_bodies = np.flatnonzero(m.body_mocapid >= 0)
         body_of_mocap = mocap_bodies[np.argsort(m.body_mocapid[mocap_bodies])]
         m.body_pos[body_of_mocap[self._mount_mocap]] = lay.mounts

@@ -103,7 +103,7 @@ class EnvConfig:
         for the whole batch: 32 contacts an env); larger batches silently lose contacts.
       solver_iterations, ls_iterations, solver_tolerance: the constraint solver's `opt.iterations`,
         `opt.ls_iterations` and `opt.tolerance` instead of the XML's (6, 8, 1e-8); None keeps the
-        XML's. For measuring what the solver costs (bench/solver_settings.py): the expert's programs
+        XML's. For measuring what the solver costs (scripts/gpu_solver.sh): the expert's programs
         and the demonstrations were made with the XML's.
     """
 

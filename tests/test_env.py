@@ -408,8 +408,11 @@ def test_solver_options_override_the_xml_and_leave_stamps_alone():
         {"solver_iterations", "ls_iterations", "solver_tolerance"}
     )
     assert checkpoint.config_fields(EnvConfig(solver_iterations=3))["solver_iterations"] == 3
-    with pytest.raises(ValueError, match="ls_iterations must be positive"):
+    with pytest.raises(ValueError, match="ls_iterations must be at least 1"):
         EnvConfig(ls_iterations=0).solver_options(load_mj_model())
+    assert EnvConfig(solver_tolerance=0.0).solver_options(load_mj_model()).opt.tolerance == 0.0
+    with pytest.raises(ValueError, match="tolerance must be at least 0"):
+        EnvConfig(solver_tolerance=-1e-6).solver_options(load_mj_model())
 
 
 def test_replay_puts_the_recorded_frame_back(env, start):

@@ -125,15 +125,16 @@ class EnvConfig:
     solver_tolerance: float | None = dataclasses.field(default=None, metadata={"new_field": True})
 
     def solver_options(self, m: mujoco.MjModel) -> mujoco.MjModel:
-        """Sets `m`'s solver options this config overrides (in place) and returns `m`."""
-        for name, value in (
-            ("iterations", self.solver_iterations),
-            ("ls_iterations", self.ls_iterations),
-            ("tolerance", self.solver_tolerance),
+        """Sets `m`'s solver options this config overrides (in place) and returns `m`. A tolerance of
+        0 is MuJoCo's "always run to the iteration cap"."""
+        for name, value, least in (
+            ("iterations", self.solver_iterations, 1),
+            ("ls_iterations", self.ls_iterations, 1),
+            ("tolerance", self.solver_tolerance, 0),
         ):
             if value is not None:
-                if value <= 0:
-                    raise ValueError(f"EnvConfig's solver {name} must be positive, got {value}")
+                if value < least:
+                    raise ValueError(f"EnvConfig's solver {name} must be at least {least}, got {value}")
                 setattr(m.opt, name, value)
         return m
 

@@ -20,6 +20,9 @@
 # the timeout cut its evaluation (the next call scored the checkpoint). Since then ppo_sweep starts a
 # chunk only when one as long as the call's longest so far still ends by its deadline, and MARGIN
 # (default 60) covers only what runs after the sweep.
+# To add runs to an earlier sweep on a fresh machine, carry runs/sweep holding its sweep.jsonl and
+# settings.json (from that call's $OUT and logs.tar): every row logged there, the base's included,
+# is skipped (the base's evaluation was 274 s with the evaluators' compile in session 36, H200).
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 R=${R:-results/paper}

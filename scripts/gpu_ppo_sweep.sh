@@ -22,7 +22,8 @@
 # (default 60) covers only what runs after the sweep.
 # To add runs to an earlier sweep on a fresh machine, carry runs/sweep holding its sweep.jsonl and
 # settings.json (from that call's $OUT and logs.tar): every row logged there, the base's included,
-# is skipped (the base's evaluation was 274 s with the evaluators' compile in session 36, H200).
+# is skipped; the evaluators then compile for the first new row instead (~105 s a mode on a fresh
+# H200, session 36).
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 R=${R:-results/paper}

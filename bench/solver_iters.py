@@ -19,7 +19,8 @@ Native MuJoCo's Newton solver is the algorithm MJX implements, with the same `it
 tolerances, but not the same arithmetic: in session 35 (64 envs, 2-core CPU) native MuJoCo (float64)
 converged in 1.0-1.1 iterations a step in every drive, at most 2, where MJX's JAX implementation
 (float32) ran 4.4 on average on the H200 (a third of the substeps at the cap of 6), its line search at
-its cap of 8 every time. So the counts here say what the physics asks for, not what MJX spends.
+its cap of 8 every time (by construction: MJX's line search is a fixed-length scan, session 36). So
+the counts here say what the physics asks for, not what MJX spends.
 MJX's JAX implementation leaves `mjx.Data.solver_niter` at 0 (session 35, CPU), so its own count is
 read off a GPU trace instead (`bench/trace_steps.py`).
 """

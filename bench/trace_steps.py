@@ -73,6 +73,21 @@ def _part(segs: list[dict], t0: float, t1: float) -> dict:
     }
 
 
+def _substep(sub: list[dict], solver_check: str) -> dict:
+    """One substep's launches split into `setup` (up to the solver's first check), `solver` (first to
+    last check) and `rest`; the solver's iterations are its checks less one."""
+    checks = [n for n, s in enumerate(sub) if s["op"] == solver_check]
+    lo, hi = (checks[0], checks[-1] + 1) if checks else (len(sub), len(sub))
+    t_lo = sub[lo]["ts"] if lo < len(sub) else sub[-1]["end"]
+    t_hi = sub[hi - 1]["end"] if hi > lo else t_lo
+    return {
+        "solver_iterations": max(len(checks) - 1, 0),
+        "setup": _part(sub[:lo], sub[0]["ts"], t_lo),
+        "solver": _part(sub[lo:hi], t_lo, t_hi),
+        "rest": _part(sub[hi:], t_hi, sub[-1]["end"]),
+    }
+
+
 def split(segs: list[dict], step_start: str, substep_start: str, substep_end: str, solver_check: str) -> dict:
     """Per control step: `before` (the IK and the action, up to the first substep), `physics` (first
     substep start to last substep end), `after` (to the next step's start); per substep: `setup` (up
@@ -103,19 +118,7 @@ def split(segs: list[dict], step_start: str, substep_start: str, substep_end: st
         while i <= last:
             if seg[i]["op"] == substep_start and (i == first or seg[i - 1]["op"] != substep_start):
                 j = next(j for j in range(i, last + 1) if seg[j]["op"] == substep_end)
-                sub = seg[i : j + 1]
-                checks = [n for n, s in enumerate(sub) if s["op"] == solver_check]
-                lo, hi = (checks[0], checks[-1] + 1) if checks else (len(sub), len(sub))
-                t_lo = sub[lo]["ts"] if lo < len(sub) else sub[-1]["end"]
-                t_hi = sub[hi - 1]["end"] if hi > lo else t_lo
-                subs.append(
-                    {
-                        "solver_iterations": max(len(checks) - 1, 0),
-                        "setup": _part(sub[:lo], sub[0]["ts"], t_lo),
-                        "solver": _part(sub[lo:hi], t_lo, t_hi),
-                        "rest": _part(sub[hi:], t_hi, sub[-1]["end"]),
-                    }
-                )
+                subs.append(_substep(seg[i : j + 1], solver_check))
                 i = j + 1
             else:
                 i += 1

@@ -23,10 +23,11 @@ import dataclasses
 import functools
 import hashlib
 import json
+import math
 import os
 import time
 import types
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -303,6 +304,7 @@ class Runner:
         self.results: dict[str, Any] = {}
         self.wall: dict[str, float] = {}
         self.devices: dict[str, str] = {}  # the machine each step ran on (a copied stamp keeps its own)
+        self.spans: dict[str, tuple[float, float]] = {}  # (start, end) in unix seconds, where stamped
         self.skipped: list[str] = []
         self.pending: dict[str, tuple[Any, tuple[str, ...]]] = {}
 
@@ -337,6 +339,7 @@ class Runner:
             self.hashes[name], self.results[name] = h, saved["result"]
             self.wall[name] = saved["wall_s"]
             self.devices[name] = saved.get("device", "not recorded")
+            self._span(name, saved)
             self.skipped.append(name)
             if name == self.until:
                 raise _Stop(name)
@@ -347,12 +350,11 @@ class Runner:
         result = _jsonable(fn())
         wall = round(time.perf_counter() - t0, 1)
         # when and by which worker, with its inputs: the order a run took can be read back
-        _write_json(
-            stamp,
-            {"name": name, "hash": h, "config": config, "result": result, "wall_s": wall,
-             "device": _device(), "started_unix": started, "finished_unix": time.time(),
-             "worker": self.worker, "inputs": list(deps)},
-        )  # fmt: skip
+        saved = {"name": name, "hash": h, "config": config, "result": result, "wall_s": wall,
+                 "device": _device(), "started_unix": started, "finished_unix": time.time(),
+                 "worker": self.worker, "inputs": list(deps)}  # fmt: skip
+        _write_json(stamp, saved)
+        self._span(name, saved)
         if self.progress:
             print(f"[{name}] finished in {wall:.0f} s", flush=True)
         self.hashes[name], self.results[name], self.wall[name] = h, result, wall
@@ -381,6 +383,7 @@ class Runner:
             time.sleep(self.POLL_S)
         self.hashes[name], self.results[name], self.wall[name] = h, saved["result"], saved["wall_s"]
         self.devices[name] = saved.get("device", "not recorded")
+        self._span(name, saved)
         before = stamp.stat().st_mtime < self.t_start
         if before:
             self.skipped.append(name)
@@ -388,6 +391,10 @@ class Runner:
             how = "done before with this config" if before else f"finished in {saved['wall_s']:.0f} s"
             print(f"[{name}] {how} (worker {self.owner(name)})", flush=True)
         return True
+
+    def _span(self, name: str, saved: dict) -> None:
+        if "started_unix" in saved:  # stamps before session 34 lack the times
+            self.spans[name] = (saved["started_unix"], saved["finished_unix"])
 
     def resolve(self, name: str) -> None:
         """Waits for step `name` (run here, or by another worker) and takes its result in."""
@@ -416,6 +423,17 @@ class Runner:
                 )
         if self.worker > 0 and os.getppid() != self.parent:
             raise WorkerError(f"worker 0 is gone; worker {self.worker} stops")
+
+
+def busy_seconds(spans: Iterable[tuple[float, float]]) -> float:
+    """Seconds in which at least one of the (start, end) intervals was running: a run's wall-clock
+    when workers overlap (the steps' sum counts shared time twice) without the gaps between calls."""
+    busy, reach = 0.0, -math.inf
+    for start, end in sorted(spans):
+        if end > reach:
+            busy += end - max(start, reach)
+            reach = end
+    return busy
 
 
 def _mean_std(per_seed: list[dict]) -> dict:
@@ -839,6 +857,9 @@ def report(out: str | os.PathLike, progress: bool = True) -> dict:
         results={n: st["result"] for n, st in stamps.items()},
         wall={n: st["wall_s"] for n, st in stamps.items()},
         devices={n: st.get("device", "not recorded") for n, st in stamps.items()},
+        spans={
+            n: (st["started_unix"], st["finished_unix"]) for n, st in stamps.items() if "started_unix" in st
+        },
         skipped=[],
     )
     ppo_paths = {f"ppo-{a}-{b}": root / "ppo" / f"{a}-{b}" for a, b in PPO_RUNS}
@@ -907,6 +928,9 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
         "device": device,
         "backend": backend,
         "wall_s_total": round(wall, 1),
+        # where every step has its times: how long some step was running (the steps' sum overcounts
+        # when workers overlap), and from the first step's start to the last one's end
+        **_busy_span(r.spans, r.wall),
         "wall_s": r.wall,
         "step_devices": {k: r.devices[k] for k in r.wall if k in r.devices},
         "skipped": r.skipped,
@@ -932,6 +956,14 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
             "single_task_D": _paired({p: tasks.get(_task_key(p), {}).get("success") for p in _POLICIES}),
         },
     }
+
+
+def _busy_span(spans: dict[str, tuple[float, float]], wall: dict[str, float]) -> dict:
+    if not wall or any(n not in spans for n in wall):
+        return {}
+    intervals = [spans[n] for n in wall]
+    first, last = min(a for a, _ in intervals), max(b for _, b in intervals)
+    return {"wall_s_busy": round(busy_seconds(intervals), 1), "wall_s_span": round(last - first, 1)}
 
 
 def _machines(devices: dict[str, str]) -> str:
@@ -999,6 +1031,13 @@ def render_markdown(s: dict) -> str:
         "",
         f"Device: {s['device']} ({s['backend']}); total wall-clock {s['wall_s_total']:.0f} s"
         + (f" (skipped, done before: {', '.join(s['skipped'])})" if s["skipped"] else "")
+        + (
+            f"; the steps' sum {sum(s['wall_s'].values()):.0f} s, some step running for "
+            f"{s['wall_s_busy']:.0f} s of the {s['wall_s_span']:.0f} s from the first one's start to the "
+            "last one's end"
+            if "wall_s_busy" in s
+            else ""
+        )
         + ".",
     ]
     if s.get("missing"):

@@ -52,10 +52,21 @@ if [ -n "${FROM:-}" ] && [ ! -d "$RES/stages" ]; then
   done
   echo "started $RES from $FROM: $(ls "$RES/stages" | tr '\n' ' ')"
 fi
+# WORKERS=2: two processes walk the protocol on the one GPU (`pipeline.step_owner` deals the steps),
+# so one compiles while the other runs; neither preallocates the device's memory (JAX takes 75% per
+# process otherwise). The second worker's log is $RES/worker1.log, copied to $OUT.
+WORKERS=${WORKERS:-1}
+[ "$WORKERS" -gt 1 ] && export XLA_PYTHON_CLIENT_PREALLOCATE=false
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-timeout "${BUDGET:-520}" python train.py --stage all --preset "$PRESET" --out "$RES" ${UNTIL:+--until "$UNTIL"} 2>&1 \
-  | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
-echo "exit ${PIPESTATUS[0]}"; tail -n 40 "$OUT/paper.log"
+t0=$(date +%s)
+timeout "${BUDGET:-520}" python train.py --stage all --preset "$PRESET" --out "$RES" --workers "$WORKERS" \
+  ${UNTIL:+--until "$UNTIL"} 2>&1 | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
+code=${PIPESTATUS[0]}
+# a worker started by the process `timeout` stopped would run on into the next call
+pkill -f "rftf_jax.pipeline" && sleep 2
+echo "exit $code after $(( $(date +%s) - t0 )) s"; tail -n 40 "$OUT/paper.log"
+[ -f "$RES/worker1.log" ] && tr '\r' '\n' <"$RES/worker1.log" | grep -v '^$' >"$OUT/worker1.log" \
+  && tail -n 15 "$OUT/worker1.log"
 # only the newest checkpoint of each run travels back, and only while a step that reads it is still to
 # run (the returned files have a size limit: four fine-tuned policies besides the BC ones passed it
 # once); the datasets stay: the later parts don't read them. KEEP_PPO="D-dense D-sparse" brings those

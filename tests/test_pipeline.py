@@ -84,6 +84,16 @@ def test_two_workers_share_steps_through_their_stamps(tmp_path):
     assert w1["a"] is None and w1["b"] == {"b": 2}
     r0, r1 = w0["runner"], w1["runner"]
     assert r0.results == r1.results and r0.hashes == r1.hashes
+    assert r0.spans == r1.spans and set(r0.spans) == {"a", "b", "c"}  # b's from worker 1's stamp
+
+
+def test_busy_seconds_counts_overlapping_steps_once_and_leaves_out_gaps():
+    assert pipeline.busy_seconds([(5, 12), (0, 10), (20, 25), (21, 22)]) == 17
+    assert pipeline.busy_seconds([]) == 0
+    spans = {"a": (100.0, 110.0), "b": (105.0, 130.0)}
+    got = pipeline._busy_span(spans, {"a": 10.0, "b": 25.0})
+    assert got == {"wall_s_busy": 30.0, "wall_s_span": 30.0}
+    assert pipeline._busy_span(spans, {"a": 10.0, "old": 3.0}) == {}  # a stamp without its times
 
 
 def test_a_worker_that_stops_is_reported_and_a_stale_stamp_is_not_taken(tmp_path):
@@ -215,6 +225,9 @@ def test_summary_markdown_has_the_papers_tables():
     md = pipeline.render_markdown(summary)
     for title in ("Table 1", "Table 2", "Table 3", "RFTF in D", "D, sparse", "0.500 ± 0.100"):
         assert title in md
+    assert "some step running" not in md
+    md = pipeline.render_markdown(summary | {"wall_s_busy": 0.8, "wall_s_span": 0.9})
+    assert "some step running for 1 s of the 1 s" in md
 
 
 def micro_preset() -> pipeline.Preset:

@@ -95,6 +95,10 @@ def main(argv: list[str] | None = None) -> int:
         help="all: processes running independent steps at once (default: 2 on a CPU with 2+ cores, else 1)",
     )
     args = parser.parse_args(argv)
+    if (args.workers or 1) > 1:
+        # before JAX starts a backend: on a GPU each process would otherwise take 75% of its memory,
+        # and the second worker would find too little (the started workers inherit this)
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     from rftf_jax import jaxcache, parallel
 
     try:  # before any other JAX call

@@ -490,8 +490,9 @@ def run(
         rerun skips what is done.
       workers: processes that run independent steps at once (`step_owner`); this one is worker 0,
         starts the others and writes the summary. On a CPU the MJX Warp step keeps one core busy
-        (threads of one process do not overlap), so two workers use a 2-core machine; on a GPU keep
-        one (each process would take the device's memory).
+        (threads of one process do not overlap), so two workers use a 2-core machine; on a GPU two
+        can share the device (one compiles while the other runs) when neither preallocates its
+        memory (`train.py --workers 2` sets XLA_PYTHON_CLIENT_PREALLOCATE=false).
       worker: this process's index (the started workers pass theirs).
     """
     preset = preset if preset is not None else get_preset(preset_name, seed)

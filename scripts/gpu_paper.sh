@@ -53,10 +53,10 @@ if [ -n "${FROM:-}" ] && [ ! -d "$RES/stages" ]; then
   echo "started $RES from $FROM: $(ls "$RES/stages" | tr '\n' ' ')"
 fi
 # WORKERS=2: two processes walk the protocol on the one GPU (`pipeline.step_owner` deals the steps),
-# so one compiles while the other runs; neither preallocates the device's memory (JAX takes 75% per
-# process otherwise). The second worker's log is $RES/worker1.log, copied to $OUT.
+# so one compiles while the other runs; train.py turns JAX's preallocation off for them (it takes 75%
+# of the device's memory per process otherwise). The second worker's log is $RES/worker1.log, copied
+# to $OUT. Not yet timed on a GPU.
 WORKERS=${WORKERS:-1}
-[ "$WORKERS" -gt 1 ] && export XLA_PYTHON_CLIENT_PREALLOCATE=false
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 t0=$(date +%s)
 timeout "${BUDGET:-520}" python train.py --stage all --preset "$PRESET" --out "$RES" --workers "$WORKERS" \

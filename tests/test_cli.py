@@ -1,8 +1,12 @@
 """The command lines fail with clear messages on bad input (no simulation is run)."""
 
+import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,3 +41,17 @@ def test_eval_rejects_bad_input():
     assert out.returncode == 2 and "one scene" in out.stderr
     out = run("eval.py", "--checkpoint", "/no/such/dir")
     assert out.returncode == 2 and "not found" in out.stderr
+
+
+def test_two_workers_turn_off_jaxs_preallocation_for_themselves(monkeypatch, tmp_path):
+    spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+    argv = ["--stage", "all", "--preset", "tiny", "--until", "nope", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit):  # the bad --until stops it before any work
+        train.main(argv)
+    assert "XLA_PYTHON_CLIENT_PREALLOCATE" not in os.environ
+    with pytest.raises(SystemExit):
+        train.main([*argv, "--workers", "2"])
+    assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"

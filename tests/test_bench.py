@@ -193,6 +193,35 @@ def test_solver_iters_counts_each_drive(tmp_path):
         assert 1.0 <= st["mean_per_env"] <= st["mean_of_batch_max"] <= st["max"] <= cap
 
 
+def test_solver_accuracy_reads_variants_copies_models_and_measures_errors():
+    import mujoco
+    import numpy as np
+    import solver_accuracy as sa
+
+    assert sa.parse_variant("6:4:") == (6, 4, None) and sa.parse_variant("::0") == (None, None, 0.0)
+    with pytest.raises(ValueError, match="IT:LS:TOL"):
+        sa.parse_variant("6:4")
+    m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
+    v = sa.with_options(m, (3, None, 0.0))
+    assert (v.opt.iterations, v.opt.ls_iterations, v.opt.tolerance) == (3, m.opt.ls_iterations, 0.0)
+    assert m.opt.iterations == 100 and m.opt.tolerance == 1e-8  # the original is left as it was
+    ref = np.array([[1.0, 0.0], [0.0, 2.0]])
+    assert sa.errors(ref, ref, 0.01)["rel_err_max"] == 0.0
+    e = sa.errors(ref + np.array([[0.0, 0.1], [0.0, 0.0]]), ref, 0.01)
+    assert e["rel_err_max"] == pytest.approx(0.1) and e["rel_err_median"] == pytest.approx(0.05)
+    assert e["max_dqvel_per_substep"] == pytest.approx(0.001)
+
+
+@pytest.mark.skipif(os.environ.get("RFTF_BENCH_SLOW") != "1", reason="compiles MJX's forward (~1 min each)")
+def test_solver_accuracy_a_one_step_solver_is_further_from_the_converged_one(tmp_path):
+    import solver_accuracy as sa
+
+    out = tmp_path / "a.json"
+    sa.main(["--batch", "2", "--control-steps", "1", "--variants", "1:1:", "--out", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert rows["1:1:"]["rel_err_max"] > 0
+
+
 def test_runner_gates_orders_and_skips(tmp_path):
     """Jobs compile together, then run one at a time in order; after the deadline they are skipped."""
     script = tmp_path / "job.py"

@@ -37,7 +37,6 @@ import solver_iters
 from mujoco import mjx
 
 from rftf_jax.envs import make_env
-from rftf_jax.envs.playtable import FINGER_OPEN, JOINT_SPEED
 
 SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
@@ -130,16 +129,9 @@ def main(argv=None) -> int:
     _, data = physics.initial_states(env, args.batch, args.seed)
     m = env.mj_model_for("D")
     states = physics.native_states(m, data, SPEC)
-    arm = np.asarray(env._arm_qadr)
-    lo, hi = np.asarray(env._joint_lo), np.asarray(env._joint_hi)
-    step = np.asarray(JOINT_SPEED) * env.ctrl_dt
-
-    def random_drive(d, rng):
-        d.ctrl[:7] = np.clip(d.qpos[arm] + rng.uniform(-1.0, 1.0, 7) * step, lo, hi)
-        d.ctrl[7] = FINGER_OPEN if rng.uniform() < 0.5 else 0.0
-
+    drive = solver_iters.make_random_drive(env)
     rng = np.random.default_rng(args.seed)
-    _, states = solver_iters.run(m, states, random_drive, args.control_steps, env.n_substeps, rng)
+    _, states = solver_iters.run(m, states, drive, args.control_steps, env.n_substeps, rng)
     dx = batched_data(m, states)
     if args.cold:  # MJX then starts from 0 or the unconstrained qacc_smooth, whichever costs less
         dx = dx.replace(qacc_warmstart=jnp.zeros_like(dx.qacc_warmstart))

@@ -60,6 +60,20 @@ def run(m, states: np.ndarray, drive, control_steps: int, n_sub: int, rng) -> tu
     return iters, out
 
 
+def make_random_drive(env):
+    """`drive(d, rng)` for `run`: a joint-target step drawn uniformly within the joint speed limits
+    (what the env's IK lets a random action do at most), the fingers opened or closed at random."""
+    arm = np.asarray(env._arm_qadr)
+    lo, hi = np.asarray(env._joint_lo), np.asarray(env._joint_hi)
+    step = np.asarray(JOINT_SPEED) * env.ctrl_dt
+
+    def random_drive(d, rng):
+        d.ctrl[:7] = np.clip(d.qpos[arm] + rng.uniform(-1.0, 1.0, 7) * step, lo, hi)
+        d.ctrl[7] = FINGER_OPEN if rng.uniform() < 0.5 else 0.0
+
+    return random_drive
+
+
 def stats(iters: np.ndarray, cap: int) -> dict:
     """Iterations [steps, B]: the mean per env and step, the mean of each step's batch maximum (what
     a vmapped solver runs), and the share of steps whose batch maximum is the cap."""
@@ -87,16 +101,10 @@ def main(argv=None) -> int:
     n_sub = env.n_substeps
     states = physics.native_states(m, data, SPEC)
 
-    arm = np.asarray(env._arm_qadr)
-    lo, hi = np.asarray(env._joint_lo), np.asarray(env._joint_hi)
-    step = np.asarray(JOINT_SPEED) * env.ctrl_dt
+    random_drive = make_random_drive(env)
 
     def hold(d, rng):  # the state carries its ctrl: the benchmark's, unchanged
         pass
-
-    def random_drive(d, rng):
-        d.ctrl[:7] = np.clip(d.qpos[arm] + rng.uniform(-1.0, 1.0, 7) * step, lo, hi)
-        d.ctrl[7] = FINGER_OPEN if rng.uniform() < 0.5 else 0.0
 
     rng = np.random.default_rng(args.seed)
     h1, after = run(m, states, hold, args.control_steps, n_sub, rng)

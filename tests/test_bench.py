@@ -213,13 +213,17 @@ def test_solver_accuracy_reads_variants_copies_models_and_measures_errors():
 
 
 @pytest.mark.skipif(os.environ.get("RFTF_BENCH_SLOW") != "1", reason="compiles MJX's forward (~1 min each)")
-def test_solver_accuracy_a_one_step_solver_is_further_from_the_converged_one(tmp_path):
+def test_solver_accuracy_compares_the_same_states(tmp_path):
     import solver_accuracy as sa
 
     out = tmp_path / "a.json"
-    sa.main(["--batch", "2", "--control-steps", "1", "--variants", "1:1:", "--out", str(out)])
-    rows = json.loads(out.read_text())["rows"]
-    assert rows["1:1:"]["rel_err_max"] > 0
+    sa.main(["--batch", "2", "--control-steps", "1", "--reps", "1", "--variants", "1:1:", "--out", str(out)])
+    r = json.loads(out.read_text())
+    # a one-step solve of these states is within float32 rounding of the converged one (session 37);
+    # a mismatch of states or envs between the two would be off by far more
+    assert r["rows"]["1:1:"]["rel_err_max"] < 1e-5 and r["rows"]["1:1:"]["forward_best_s"] > 0
+    assert 0 < r["rows"]["native (float64, the XML's options)"]["rel_err_max"] < 0.05
+    assert r["settings"]["warm_start"] and r["settings"]["contacts_per_state_mean"] > 0
 
 
 def test_runner_gates_orders_and_skips(tmp_path):

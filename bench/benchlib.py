@@ -466,6 +466,14 @@ def write_json(path: str | os.PathLike, obj: dict) -> None:
     checkpoint.write_json(path, obj)
 
 
+def report(result: dict, out: str | os.PathLike | None) -> None:
+    """Prints a benchmark's result without its `meta` (versions, host) and writes all of it to `out`
+    as JSON when given."""
+    print(json.dumps({k: v for k, v in result.items() if k != "meta"}, indent=1))
+    if out:
+        write_json(out, result)
+
+
 def since(t0: float) -> float:
     return round(time.perf_counter() - t0, 3)
 

@@ -36,7 +36,7 @@ import physics
 import solver_iters
 from mujoco import mjx
 
-from rftf_jax.envs import make_env
+from rftf_jax.envs import EnvConfig, make_env
 
 SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
@@ -51,11 +51,10 @@ def parse_variant(v: str) -> tuple[int | None, int | None, float | None]:
 
 
 def with_options(m: mujoco.MjModel, variant: tuple) -> mujoco.MjModel:
-    m = copy.copy(m)  # MjModel's copy is a deep one
-    for name, value in zip(("iterations", "ls_iterations", "tolerance"), variant, strict=True):
-        if value is not None:
-            setattr(m.opt, name, value)
-    return m
+    """A copy of `m` (MjModel's copy is a deep one) with the variant's solver options, set as the env
+    sets them (`EnvConfig.solver_options`, which also refuses counts under 1 and a negative
+    tolerance)."""
+    return EnvConfig(**dict(zip(benchlib.SOLVER_FLAGS, variant, strict=True))).solver_options(copy.copy(m))
 
 
 def batched_data(m: mujoco.MjModel, states: np.ndarray) -> mjx.Data:
@@ -73,7 +72,7 @@ def mjx_qacc(m: mujoco.MjModel, dx: mjx.Data, reps: int = 0) -> tuple[np.ndarray
     `reps` timed calls after the compiling one in seconds, None for none)."""
     mx = mjx.put_model(m, impl="jax")
     # the model a constant of the program, as in the env's step: passed as an argument, one forward of
-    # 64 states took 156 s on the 2-core CPU (session 37), against 0.8 s for 16 states so
+    # 64 states took 156 s on the 2-core CPU (session 37), against 0.8 s for 16 states held constant
     fwd = jax.jit(jax.vmap(lambda d: mjx.forward(mx, d)))
     qacc = np.asarray(fwd(dx).qacc, np.float64)
     times = []
@@ -84,14 +83,15 @@ def mjx_qacc(m: mujoco.MjModel, dx: mjx.Data, reps: int = 0) -> tuple[np.ndarray
     return qacc, (min(times) if times else None)
 
 
-def native_qacc(m: mujoco.MjModel, states: np.ndarray) -> np.ndarray:
+def native_forward(m: mujoco.MjModel, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Native MuJoCo's `mj_forward` of each state: ([B, nv] accelerations, [B] contact counts)."""
     d = mujoco.MjData(m)
-    out = np.empty((len(states), m.nv))
+    qacc, ncon = np.empty((len(states), m.nv)), np.empty(len(states), np.int32)
     for i, s in enumerate(states):
         mujoco.mj_setState(m, d, s, SPEC)
         mujoco.mj_forward(m, d)
-        out[i] = d.qacc
-    return out
+        qacc[i], ncon[i] = d.qacc, d.ncon
+    return qacc, ncon
 
 
 def errors(qacc: np.ndarray, ref: np.ndarray, dt: float) -> dict:
@@ -119,15 +119,14 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
-    try:
-        variants = {v: parse_variant(v) for v in args.variants}
-        reference = parse_variant(args.reference)
+    env = make_env("D", impl="jax")
+    m = env.mj_model_for("D")
+    try:  # every variant's model before the states are made: a bad one stops at once
+        models = {v: with_options(m, parse_variant(v)) for v in args.variants}
+        reference = with_options(m, parse_variant(args.reference))
     except ValueError as err:
         p.error(str(err))
-
-    env = make_env("D", impl="jax")
     _, data = physics.initial_states(env, args.batch, args.seed)
-    m = env.mj_model_for("D")
     states = physics.native_states(m, data, SPEC)
     drive = solver_iters.make_random_drive(env)
     rng = np.random.default_rng(args.seed)
@@ -136,16 +135,11 @@ def main(argv=None) -> int:
     if args.cold:  # MJX then starts from 0 or the unconstrained qacc_smooth, whichever costs less
         dx = dx.replace(qacc_warmstart=jnp.zeros_like(dx.qacc_warmstart))
     dt = float(m.opt.timestep)
-    ref, _ = mjx_qacc(with_options(m, reference), dx)
-    d = mujoco.MjData(m)
-    ncon = []
-    for s in states:
-        mujoco.mj_setState(m, d, s, SPEC)
-        mujoco.mj_forward(m, d)
-        ncon.append(d.ncon)
-    rows = {"native (float64, the XML's options)": errors(native_qacc(m, states), ref, dt)}
-    for name, v in variants.items():
-        qacc, best = mjx_qacc(with_options(m, v), dx, args.reps)
+    ref, _ = mjx_qacc(reference, dx)
+    native, ncon = native_forward(m, states)
+    rows = {"native (float64, the XML's options)": errors(native, ref, dt)}
+    for name, mv in models.items():
+        qacc, best = mjx_qacc(mv, dx, args.reps)
         rows[name] = errors(qacc, ref, dt) | {"forward_best_s": best}
         print(name, json.dumps(rows[name]), flush=True)
     result = {
@@ -163,9 +157,7 @@ def main(argv=None) -> int:
         },
         "rows": rows,
     }
-    print(json.dumps({k: v for k, v in result.items() if k != "meta"}, indent=1))
-    if args.out:
-        benchlib.write_json(args.out, result)
+    benchlib.report(result, args.out)
     return 0
 
 

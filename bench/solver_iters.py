@@ -28,7 +28,6 @@ read off a GPU trace instead (`bench/trace_steps.py`).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import benchlib
@@ -127,9 +126,7 @@ def main(argv=None) -> int:
         "hold_next": stats(h2, m.opt.iterations),
         "random": stats(r1, m.opt.iterations),
     }
-    print(json.dumps({k: v for k, v in result.items() if k != "meta"}, indent=1))
-    if args.out:
-        benchlib.write_json(args.out, result)
+    benchlib.report(result, args.out)
     return 0
 
 

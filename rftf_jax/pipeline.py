@@ -188,8 +188,9 @@ def _paper() -> Preset:
     # naming the scene (`paper-mix` in session 28). On the 2-core CPU (bench/bc_check.py, ABC -> D, the
     # eight fixture tasks, 8 episodes a cell, session 28) it lifted success in D with evaluation
     # phrasings from 0.55 / 0.53 to 0.67 / 0.67 (BC seeds 0 / 1). At paper size (H100, session 29, all
-    # 24 steps in three device calls, results/paper/): 28.5% single-task success in D and 40.9% in ABC
-    # against 21.3% / 26.5% for `paper-handles` and 15.0% / 35.7% for `paper-token`; Avg. Len. 0.435.
+    # 24 steps in three device calls, results/paper-s29/): 28.5% single-task success in D and 40.9% in
+    # ABC against 21.3% / 26.5% for `paper-handles` and 15.0% / 35.7% for `paper-token`; Avg. Len. 0.435.
+    # Rebuilt on H200s: 35.9% in D (session 30), 26.3% (session 38, results/paper/, two workers).
     p = _paper_handles()
     return dataclasses.replace(p, bc=dataclasses.replace(p.bc, layout_mix=0.5))
 
@@ -818,7 +819,8 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         ppo_paths,
         wall,
         _machines(r.devices) or _device(),
-        jax.default_backend(),
+        # a rerun that skipped every step ran nothing here: its numbers are the stamps' machines'
+        jax.default_backend() if len(r.skipped) < len(r.wall) else "report of the stamps",
     )
     try:
         from rftf_jax import plots

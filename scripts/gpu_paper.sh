@@ -2,6 +2,7 @@
 # The paper preset on the GPU machine, in parts that fit one device call each (`run` tool, $OUT set).
 #   UNTIL=value-check bash scripts/gpu_paper.sh     # part 1: demos, base policies, value model
 #   bash scripts/gpu_paper.sh                       # later parts: fine-tuning and evaluation (continues)
+#   RES=runs/p WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # the whole protocol, twice (session 38)
 #   PRESET=paper-rel RES=runs/paper-rel bash scripts/gpu_paper.sh   # another preset, another directory
 #   PRESET=paper-tuned RES=runs/paper-tuned FROM=runs/paper bash scripts/gpu_paper.sh   # paper's base
 # RES under an ignored directory (runs/) survives between calls on a warm machine; a tracked one
@@ -55,7 +56,8 @@ fi
 # WORKERS=2: two processes walk the protocol on the one GPU (`pipeline.step_owner` deals the steps),
 # so one compiles while the other runs; train.py turns JAX's preallocation off for them (it takes 75%
 # of the device's memory per process otherwise). The second worker's log is $RES/worker1.log, copied
-# to $OUT. Not yet timed on a GPU.
+# to $OUT. Session 38 (H200): all 24 steps of `paper` in two calls (556 s + 501 s, BUDGET 555) against
+# session 29's three calls with one worker on an H100 (1,584 s).
 WORKERS=${WORKERS:-1}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 t0=$(date +%s)

@@ -2,7 +2,7 @@
 # The paper preset on the GPU machine, in parts that fit one device call each (`run` tool, $OUT set).
 #   UNTIL=value-check bash scripts/gpu_paper.sh     # part 1: demos, base policies, value model
 #   bash scripts/gpu_paper.sh                       # later parts: fine-tuning and evaluation (continues)
-#   RES=runs/p WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # the whole protocol, twice (session 38)
+#   RES=runs/p WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # all of it in two calls (session 38, H200)
 #   PRESET=paper-rel RES=runs/paper-rel bash scripts/gpu_paper.sh   # another preset, another directory
 #   PRESET=paper-tuned RES=runs/paper-tuned FROM=runs/paper bash scripts/gpu_paper.sh   # paper's base
 # RES under an ignored directory (runs/) survives between calls on a warm machine; a tracked one

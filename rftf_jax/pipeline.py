@@ -39,6 +39,8 @@ EVAL_SCENE = "D"
 TRAIN_SCENES = "ABC"
 PPO_RUNS = (("ABC", "dense"), ("ABC", "sparse"), ("D", "dense"), ("D", "sparse"))
 LEVELS = ("L1", "L2", "L3", "L4", "L5", "avg_len")
+# the summary's backend where no step ran in the process that wrote it (`report`, a rerun that skipped all)
+FROM_STAMPS = "report of the stamps"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -819,8 +821,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         ppo_paths,
         wall,
         _machines(r.devices) or _device(),
-        # a rerun that skipped every step ran nothing here: its numbers are the stamps' machines'
-        jax.default_backend() if len(r.skipped) < len(r.wall) else "report of the stamps",
+        jax.default_backend() if len(r.skipped) < len(r.wall) else FROM_STAMPS,
     )
     try:
         from rftf_jax import plots
@@ -872,7 +873,7 @@ def report(out: str | os.PathLike, progress: bool = True) -> dict:
     # a run split over calls may have used several machines: each stamp names its own
     summary = _summary(
         saved["preset"], preset, r, root, evals, tasks, ppo_paths, sum(r.wall.values()), _machines(r.devices),
-        "report of the stamps",
+        FROM_STAMPS,
     )  # fmt: skip
     summary["missing"] = [n for n in names if n not in stamps]
     try:

@@ -297,7 +297,7 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     assert "D" in s["value"]["check"] and (out / "summary.md").read_text().startswith("# RFTF protocol")
     again = pipeline.run("micro", out=out, preset=micro_preset(), progress=False)
     assert set(again["skipped"]) == set(s["wall_s"]) and again["eval"] == s["eval"]
-    assert s["backend"] == "cpu" and again["backend"] == "report of the stamps"
+    assert s["backend"] == "cpu" and again["backend"] == pipeline.FROM_STAMPS == "report of the stamps"
     stopped = pipeline.run("micro", out=out, preset=micro_preset(), progress=False, until="value")
     assert stopped["stopped_after"] == "value"
     with pytest.raises(ValueError, match="unknown step"):

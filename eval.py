@@ -34,7 +34,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--show-chains", type=int, default=0, help="only print the first N chains and exit")
     p.add_argument("--out", default=None, help="write the results as JSON here")
+    p.add_argument(
+        "--deterministic", action="store_true", help="bit-for-bit repeatable GPU runs (~20%% slower)"
+    )
     args = p.parse_args(argv)
+    if args.deterministic:
+        from rftf_jax import determinism
+
+        determinism.request()
     from rftf_jax import jaxcache
 
     jaxcache.enable()
@@ -101,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
 def _result(args, env, per_seed: dict, keys: list[str]) -> dict:
     import jax
 
+    from rftf_jax import determinism
+
     return {
         "policy": "expert" if args.expert else args.checkpoint,
         "scene": args.env,
@@ -109,6 +118,7 @@ def _result(args, env, per_seed: dict, keys: list[str]) -> dict:
         "actions": "sampled" if args.sample else "greedy",
         "impl": env.impl,
         "device": str(jax.devices()[0].device_kind),
+        "deterministic_ops": determinism.requested(),
         "seeds": list(args.seeds),
         "complete": len(per_seed) == len(args.seeds),  # False in the file written after each seed
         "per_seed": per_seed,

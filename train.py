@@ -86,6 +86,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-processes", type=int, default=None, help="multi-host: process count")
     parser.add_argument("--process-id", type=int, default=None, help="multi-host: this process's index")
     parser.add_argument(
+        "--deterministic",
+        action="store_true",
+        help="bit-for-bit repeatable GPU runs (XLA deterministic ops, ~20%% slower; rftf_jax/determinism.py)",
+    )
+    parser.add_argument(
         "--until", default=None, help="all: stop after this step (see results/<preset>/stages)"
     )
     parser.add_argument(
@@ -99,6 +104,10 @@ def main(argv: list[str] | None = None) -> int:
         # before JAX starts a backend: on a GPU each process would otherwise take 75% of its memory,
         # and the second worker would find too little (the started workers inherit this)
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    if args.deterministic:
+        from rftf_jax import determinism
+
+        determinism.request()  # before JAX starts a backend; the workers inherit it
     from rftf_jax import jaxcache, parallel
 
     try:  # before any other JAX call

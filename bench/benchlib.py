@@ -111,6 +111,22 @@ SOLVER_FLAGS = {
 }
 
 
+def add_cache_arg(parser) -> None:
+    """--cache DIR: JAX's persistent compilation cache in DIR (default off, so compiles are timed)."""
+    parser.add_argument(
+        "--cache", default=None, help="persistent compilation cache directory (default: off; a rerun loads)"
+    )
+
+
+def enable_cache(args) -> str | None:
+    """Turns the persistent cache on when --cache was given; its directory or None."""
+    if not args.cache:
+        return None
+    from rftf_jax import jaxcache
+
+    return jaxcache.enable(args.cache)
+
+
 def add_solver_args(parser) -> None:
     """--solver-iterations, --ls-iterations, --solver-tolerance: the env's solver options."""
     for name, (kind, text) in SOLVER_FLAGS.items():

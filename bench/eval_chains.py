@@ -71,7 +71,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--profile", default=None, help="trace one more run (jax.profiler) into this directory")
     p.add_argument("--out", default=None)
+    benchlib.add_cache_arg(p)
     args = p.parse_args(argv)
+    cache = benchlib.enable_cache(args)
     t_imports = time.perf_counter()
 
     from rftf_jax import bc, evaluate, models, rollout
@@ -175,6 +177,7 @@ def main(argv=None) -> int:
         "benchmark": "eval_chains",
         "meta": benchlib.meta(),
         "settings": {
+            "compilation_cache": cache,
             "num_sequences": args.num_sequences,
             "max_steps": args.max_steps,
             "scene": args.scene,

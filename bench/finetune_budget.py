@@ -42,7 +42,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--profile", default=None, help="trace one more iteration (jax.profiler) into this dir")
     p.add_argument("--out", default=None)
+    benchlib.add_cache_arg(p)
     args = p.parse_args(argv)
+    cache = benchlib.enable_cache(args)
 
     from pipeline import minibatches_for
 
@@ -109,6 +111,7 @@ def main(argv=None) -> int:
         "benchmark": "finetune_budget",
         "meta": benchlib.meta(),
         "settings": {
+            "compilation_cache": cache,
             "episodes": iterations * args.num_envs,
             "episodes_asked": args.episodes,
             "iterations": iterations,

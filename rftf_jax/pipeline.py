@@ -244,9 +244,14 @@ class _Stop(Exception):
 
 
 def _device() -> str:
+    """The device kind, marked where XLA's deterministic GPU ops were on (`train.py --deterministic`)."""
     import jax
 
-    return str(jax.devices()[0].device_kind)
+    from rftf_jax import determinism
+
+    dev = jax.devices()[0]
+    mark = ", deterministic ops" if dev.platform == "gpu" and determinism.requested() else ""
+    return f"{dev.device_kind}{mark}"
 
 
 def _jsonable(x: Any) -> Any:

@@ -7,10 +7,15 @@
 # GEMM/fusion kernels while compiling; XLA's heuristics pick), notriton (autotune0 and
 # --xla_gpu_enable_triton_gemm=false), llvmpar (--xla_gpu_enable_llvm_module_compilation_parallelism=true:
 # the program's LLVM module split and compiled on several host threads; off by default, recommended by
-# NVIDIA's JAX-Toolbox, and what JAX turns on with its XLA kernel cache; untried).
+# NVIDIA's JAX-Toolbox; session 39: not a flag of jax 0.11.2's XLA, which stops at "Unknown flag").
+# warm: no flags, JAX's persistent compilation cache in a fresh directory, run twice (warm1 fills the
+# cache, so it is a cold run that also writes; warm2 loads the programs: what a second run on the same
+# machine sees).
 # Writes $OUT/{budget,eval}_<variant>.json and one log ($OUT/compile_flags.log).
 # Session 34 (one H200): default 141.3 s (budget) and 145.6 s (eval) end to end; autotune0 ran past
 # LIMIT=150 in both, so no faster (docs/benchmarks.md).
+# Session 39 (one H200): VARIANTS="default llvmpar warm" budget: 115.3 s cold, warm1 128.6, warm2 45.7 s;
+# VARIANTS=warm eval: 115.1 s, then 55.2 s.
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=
 what=${*:-budget eval}
@@ -20,6 +25,7 @@ flags_of() {
     autotune0) echo "--xla_gpu_autotune_level=0" ;;
     notriton) echo "--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false" ;;
     llvmpar) echo "--xla_gpu_enable_llvm_module_compilation_parallelism=true" ;;
+    warm) echo "" ;;
     *) echo "unknown variant $1" >&2; return 1 ;;
   esac
 }
@@ -31,10 +37,13 @@ for w in $what; do
       eval) cmd=(python bench/eval_chains.py --num-sequences 1000 --max-steps 360) ;;
       *) echo "unknown benchmark $w (budget, eval)" >&2; exit 2 ;;
     esac
-    echo "== $w $v XLA_FLAGS='$f'"
-    XLA_FLAGS="$f" timeout "${LIMIT:-200}" "${cmd[@]}" --out "$OUT/${w}_$v.json" >>"$OUT/compile_flags.log" 2>&1
-    echo "exit $?"
-    python - "$OUT/${w}_$v.json" <<'EOF'
+    runs=("$v") extra=()
+    [ "$v" = warm ] && runs=(warm1 warm2) extra=(--cache "/tmp/xla-warm-$w-$$")
+    for tag in "${runs[@]}"; do
+      echo "== $w $tag XLA_FLAGS='$f'"
+      XLA_FLAGS="$f" timeout "${LIMIT:-200}" "${cmd[@]}" "${extra[@]}" --out "$OUT/${w}_$tag.json" >>"$OUT/compile_flags.log" 2>&1
+      echo "exit $?"
+      python - "$OUT/${w}_$tag.json" <<'EOF'
 import json, sys
 try:
     d = json.load(open(sys.argv[1]))
@@ -45,5 +54,6 @@ row.update({k: d[k] for k in ("env_steps_per_s_run", "env_steps_per_s", "chunk_s
 row.update((d.get("compile") or {}).get("events") or {})
 print(json.dumps(row))
 EOF
+    done
   done
 done

@@ -62,7 +62,7 @@ WORKERS=${WORKERS:-1}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 t0=$(date +%s)
 timeout "${BUDGET:-520}" python train.py --stage all --preset "$PRESET" --out "$RES" --workers "$WORKERS" \
-  ${UNTIL:+--until "$UNTIL"} 2>&1 | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
+  ${UNTIL:+--until "$UNTIL"} ${DETERMINISTIC:+--deterministic} 2>&1 | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
 code=${PIPESTATUS[0]}
 # a worker started by the process `timeout` stopped would run on into the next call
 pkill -f "rftf_jax.pipeline" && sleep 2

@@ -7,6 +7,9 @@
 # Writes $OUT/env_<variant>.json and $OUT/tasks_<variant>.json (at most 8 files come back: 4 variants).
 # Put the baseline (6:8:) first: the budget stops the last variants, and a variant is only worth
 # its baseline on the same machine (session 36 listed it second and lost it).
+# Session 39 (H200): VARIANTS="6:8: 6:8:1e-5" EPISODES=20 in 369 s: 75,422 against 97,437 env steps/s,
+# the expert 2,150 and 2,151 of 2,160, no cell under 90% either way. The GPU's physics does not repeat
+# by default (bench/determinism.py), so "paired" cells differ by noise too.
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader

@@ -55,3 +55,25 @@ def test_two_workers_turn_off_jaxs_preallocation_for_themselves(monkeypatch, tmp
     with pytest.raises(SystemExit):
         train.main([*argv, "--workers", "2"])
     assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+
+
+def test_deterministic_flag_reaches_xla_flags_before_jax_starts(tmp_path):
+    """train.py / eval.py --deterministic put XLA's deterministic ops into the environment (which the
+    pipeline's workers inherit), before the bad input stops them and before any JAX backend starts."""
+    for script, argv in (
+        ("train.py", ["--stage", "all", "--preset", "tiny", "--until", "nope", "--out", str(tmp_path)]),
+        ("eval.py", ["--env", "E"]),
+    ):
+        code = (
+            "import os, runpy, sys\n"
+            f"sys.argv = [{script!r}, '--deterministic', *{argv!r}]\n"
+            "try:\n"
+            f"    runpy.run_path({script!r}, run_name='__main__')\n"
+            "except SystemExit as e:\n"
+            "    print('exit', e.code)\n"
+            "print(os.environ.get('XLA_FLAGS'))\n"
+        )
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.split() == ["exit", "2", "--xla_gpu_deterministic_ops=true"], (script, out.stdout)

@@ -1,0 +1,36 @@
+"""Bit-for-bit repeatable runs on a GPU (`train.py --deterministic`, `eval.py --deterministic`).
+
+MJX's physics on a GPU does not repeat by default: XLA's GPU scatter-adds use atomics, whose order of
+floating-point additions varies from call to call, and a contact-rich scene amplifies the last bit.
+Measured on one NVIDIA H200 (session 39, `bench/determinism.py`, 4096 envs x 100 control steps of
+random actions): the same compiled rollout called three times on the same inputs differed in 4,085 of
+4,096 envs; with XLA's `--xla_gpu_deterministic_ops=true` the three calls, and two processes compiling
+on their own, gave the same bits, at 23% less env throughput (71,170 -> 54,878 env steps/s) and 20%
+less for the fine-tuning iteration (65,199 -> 52,051 at 4096 x 25). The CPU repeats either way.
+
+The flag must reach XLA before JAX starts a backend, so `request()` goes first in a command-line tool;
+processes it starts (the pipeline's workers) inherit it through the environment.
+"""
+
+from __future__ import annotations
+
+import os
+
+FLAG = "--xla_gpu_deterministic_ops=true"
+
+
+def request() -> None:
+    """Adds FLAG to XLA_FLAGS (idempotent). Raises RuntimeError when a JAX backend already runs."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if FLAG in flags.split():
+        return
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError("deterministic ops must be requested before JAX starts a backend")
+    os.environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
+
+
+def requested() -> bool:
+    """Whether this process's XLA_FLAGS ask for deterministic GPU ops."""
+    return FLAG in os.environ.get("XLA_FLAGS", "").split()

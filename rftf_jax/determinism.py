@@ -24,9 +24,12 @@ def request() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if FLAG in flags.split():
         return
-    from jax._src import xla_bridge
+    try:  # a private helper of JAX's; where a version lacks it, the caller's order is trusted
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:
+        backends_are_initialized = lambda: False  # noqa: E731
 
-    if xla_bridge.backends_are_initialized():
+    if backends_are_initialized():
         raise RuntimeError("deterministic ops must be requested before JAX starts a backend")
     os.environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
 

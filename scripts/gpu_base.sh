@@ -6,9 +6,13 @@
 # processes on one GPU: neither preallocates). Brings back the logs, the two JSONs, the stamps and the
 # BC checkpoint.
 #   PRESET=paper-handles BUDGET_BC=400 bash scripts/gpu_base.sh   # default PRESET=paper-rel (session 26)
+# DETERMINISTIC=1: every process with XLA's deterministic GPU ops (rftf_jax/determinism.py; session 39:
+# the env rollout then repeats bit for bit, 20-23% slower); two such calls into different RES should
+# give the same demonstrations, BC and success table (untried: BC's kernels were not checked).
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
 PRESET=${PRESET:-paper-rel}
+[ -n "${DETERMINISTIC:-}" ] && export XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_deterministic_ops=true"
 # under runs/ (ignored): it survives between calls on a warm machine, where gpu_paper.sh can go on with it:
 #   PRESET=$PRESET RES=runs/$PRESET bash scripts/gpu_paper.sh
 RES=${RES:-runs/$PRESET}

@@ -58,6 +58,8 @@ fi
 # of the device's memory per process otherwise). The second worker's log is $RES/worker1.log, copied
 # to $OUT. Session 38 (H200): all 24 steps of `paper` in two calls (556 s + 501 s, BUDGET 555) against
 # session 29's three calls with one worker on an H100 (1,584 s).
+# DETERMINISTIC=1: train.py --deterministic (XLA's deterministic GPU ops: bit-for-bit repeatable
+# physics, 20-23% less throughput on an H200, session 39), so that two rebuilds can agree.
 WORKERS=${WORKERS:-1}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 t0=$(date +%s)

@@ -147,7 +147,8 @@ def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
     def start(params, key, scene_id, codes, tasks, length, phrasings):
         init, _ = policy_fn(params)
         k_reset, k_phr, k_init = jax.random.split(key, 3)
-        s0 = env.reset(k_reset, scene_id, codes)
+        # the chunk's settling steps recompute the contacts, so the start compiles no physics
+        s0 = env.reset(k_reset, scene_id, codes, forward=rollout.SETTLE_STEPS == 0)
         sampled = instructions.sample_phrasing_ids(k_phr, tasks, eval_ids, eval_counts)
         phrasings = jnp.where(phrasings < 0, sampled, phrasings)
         # policy and start_info are placeholders until the settling steps end (`one_step`); settled

@@ -29,6 +29,8 @@ Every consumer (demonstrations, fine-tuning rollouts, `evaluate`) settles by the
 Here the settling steps are the first steps of the episode's scan (the policy's action replaced by
 the resting one), not a loop of their own: a second loop would hold a second copy of the whole MJX
 step, traced and compiled again (docs/benchmarks.md: a third of the fine-tuning iteration's tracing).
+For the same reason a settled episode's reset runs the kinematics alone (`reset(..., forward=False)`):
+the first settling step recomputes the contacts and forces that `mjx.forward` would have given it.
 
 Execution noise (`exec_noise`, static, default 0): the env executes the policy's action plus Gaussian
 noise of that std on every dim but the last (the gripper), clipped to [-1, 1], while `actions`
@@ -151,7 +153,8 @@ def episode(
             prefix_task_ids, prefix_phrasing_ids, start_steps, settle_steps, exec_noise,
         )  # fmt: skip
     k_reset, k_init, k_steps = jax.random.split(key, 3)
-    reset = env.reset(k_reset, scene_id, init_codes)
+    # settled, the reset's own contacts are never read: its kinematics do (one physics copy compiled)
+    reset = env.reset(k_reset, scene_id, init_codes, forward=settle_steps == 0)
     n = settle_steps + horizon
 
     def body(c, inp):
@@ -256,7 +259,8 @@ def _prefixed_episode(
         return jnp.where(rec, task_id, prefix[i]), jnp.where(rec, phrasing_id, prefix_phr[i])
 
     k_reset, k_init, k_steps = jax.random.split(key, 3)
-    reset = env.reset(k_reset, scene_id, init_codes)
+    # settled, the reset's own contacts are never read: its kinematics do (one physics copy compiled)
+    reset = env.reset(k_reset, scene_id, init_codes, forward=settle_steps == 0)
     stage0 = next_stage(jnp.int32(0))
     t_start0 = jnp.where(stage0 >= n_prefix, 0, -1).astype(jnp.int32)
 

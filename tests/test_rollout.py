@@ -68,17 +68,29 @@ def test_success_ends_the_episode(episodes):
 
 
 def test_s0_is_the_settled_reset_state(episodes):
-    """The episode's settling steps (inside its scan) give the state `rollout.settle` gives."""
+    """The episode's settling steps (inside its scan) give the state `rollout.settle` gives, and a
+    reset without `mjx.forward` (the episode's own) settles to the full reset's state bit for bit."""
     eps, _ = episodes
     env = make_env("ABCD")
     keys = jax.random.split(jax.random.PRNGKey(0), 2)  # as `rollout.rollout` and `episode` split them
     k_reset = jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys)
-    settled = jax.jit(
-        jax.vmap(lambda k, s, c: rollout.settle(env, env.reset(k, s, c), rollout.SETTLE_STEPS))
-    )(k_reset, jnp.asarray([3, 1], jnp.int32), jnp.tile(jnp.asarray(INIT), (2, 1)))
+
+    def both(k, s, c):
+        full, light = env.reset(k, s, c), env.reset(k, s, c, forward=False)
+        return tuple(rollout.settle(env, r, rollout.SETTLE_STEPS) for r in (full, light)) + (light,)
+
+    args = (k_reset, jnp.asarray([3, 1], jnp.int32), jnp.tile(jnp.asarray(INIT), (2, 1)))
+    settled, from_light, light = jax.jit(jax.vmap(both))(*args)
     for got, want in [(eps.robot_obs, settled.obs.robot_obs), (eps.scene_obs, settled.obs.scene_obs)]:
         np.testing.assert_allclose(got[:, 0], np.asarray(want), atol=1e-5)
     assert np.asarray(settled.step).tolist() == [0, 0]
+    # the light reset has no contacts of its own; settled, it holds every leaf of the full one
+    assert not np.asarray(light.info.contacts).any() and np.asarray(settled.info.contacts).any()
+    for path, want in jax.tree_util.tree_flatten_with_path(settled)[0]:
+        got = from_light
+        for k in path:
+            got = getattr(got, k.name)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=jax.tree_util.keystr(path))
 
 
 class _Wrapped:
@@ -87,8 +99,8 @@ class _Wrapped:
     def __init__(self, env):
         self.env, self.config = env, env.config
 
-    def reset(self, *args):
-        return self.env.reset(*args)
+    def reset(self, *args, **kwargs):
+        return self.env.reset(*args, **kwargs)
 
     def check_batch(self, n):
         return self.env.check_batch(n)

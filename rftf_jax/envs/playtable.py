@@ -463,7 +463,9 @@ class PlaytableEnv:
     # ----------------------------------------------------------------------------------------------
     # Reset
 
-    def reset(self, key: jax.Array, scene_id: jax.Array, init: jax.Array | None = None) -> EnvState:
+    def reset(
+        self, key: jax.Array, scene_id: jax.Array, init: jax.Array | None = None, *, forward: bool = True
+    ) -> EnvState:
         """Arm at CALVIN's initial joints, fixtures and blocks in a symbolic initial state.
 
         Args:
@@ -472,6 +474,13 @@ class PlaytableEnv:
           init: [8] int32 symbolic state codes (`rftf_jax.tasks.symbolic.encode_state`) or None for a
             random CALVIN initial state. Blocks may start on the table or on either side of the
             shelf; other locations are not initial states and are placed on the table.
+          forward: (static) False computes the kinematics alone (poses, frames and the quantities IK
+            reads) instead of `mjx.forward`: `info.contacts` is then all False and the data's
+            contacts, forces, accelerations and sensors empty until the first `step`, which
+            recomputes them all from qpos, qvel, ctrl and mocap (forward writes no warm start), so
+            a step after it gives the same state as after a full reset. For callers that step
+            before they read the state (the settling steps): their program then holds one copy of
+            the collision and constraint solve instead of two, which XLA compiles once less.
         Returns:
           The initial EnvState.
         """
@@ -515,7 +524,7 @@ class PlaytableEnv:
             ctrl=ctrl,
             mocap_pos=self._scene_mocap[scene_id],
         )
-        data = mjx.forward(m, data)
+        data = mjx.forward(m, data) if forward else mjx.com_pos(m, mjx.kinematics(m, data))
         tcp_pos = data.site_xpos[self._tcp_site]
         tcp_euler = controller.mat_to_euler(data.site_xmat[self._tcp_site].reshape(3, 3))
         last_gripper = jnp.float32(1.0)

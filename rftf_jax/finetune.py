@@ -102,15 +102,18 @@ def make_optimizer(cfg: FinetuneConfig, params: dict, lr: jax.Array | float | No
     return models.freeze_optimizer(optax.adam(cfg.lr if lr is None else lr), params, ("action",))
 
 
+# One program per tree, not one eager copy per leaf shape (each a compile, on a GPU too).
+_copy_tree = jax.jit(lambda t: jax.tree.map(jnp.copy, t))
+
+
 def init_state(cfg: FinetuneConfig, policy_params: dict, value_params: dict, key: jax.Array) -> FinetuneState:
     """A fresh state; copies its inputs, since the compiled iteration donates (consumes) the state."""
     tx = make_optimizer(cfg, policy_params)
-    copy = lambda t: jax.tree.map(jnp.copy, t)
     return FinetuneState(
-        params=copy(policy_params),
-        ref_params=copy(policy_params),
-        value_params=copy(value_params),
-        opt_state=tx.init(policy_params),
+        params=_copy_tree(policy_params),
+        ref_params=_copy_tree(policy_params),
+        value_params=_copy_tree(value_params),
+        opt_state=jax.jit(tx.init)(policy_params),
         kl_coef=jnp.float32(cfg.kl_coef),
         key=key,
         iteration=jnp.int32(0),
@@ -289,7 +292,9 @@ def scene_weights(scene_ids, num_scenes: int = len(layouts.SCENES)) -> jax.Array
     ids = [int(i) for i in scene_ids]
     if not ids or min(ids) < 0 or max(ids) >= num_scenes:
         raise ValueError(f"scene ids must be in 0..{num_scenes - 1}, got {ids}")
-    return jnp.zeros(num_scenes, jnp.float32).at[jnp.asarray(ids)].set(1.0 / len(set(ids)))
+    weights = np.zeros(num_scenes, np.float32)
+    weights[ids] = 1.0 / len(set(ids))
+    return jnp.asarray(weights)
 
 
 class _Bound:
@@ -315,9 +320,14 @@ class _Bound:
         return getattr(self.stage, name)
 
 
+# One compiled update, not five eager ops each compiled; the target static, so that its band is
+# computed in Python as in the eager call.
+_adapt_kl_coef = jax.jit(ppo.adapt_kl_coef, static_argnums=2)
+
+
 def adapt_kl(state: FinetuneState, kl: float, cfg: FinetuneConfig) -> FinetuneState:
     """The Python loop's KL-coefficient update between iterations (`ppo.adapt_kl_coef`)."""
-    return state.replace(kl_coef=ppo.adapt_kl_coef(state.kl_coef, jnp.float32(kl), cfg.kl_target))
+    return state.replace(kl_coef=_adapt_kl_coef(state.kl_coef, jnp.float32(kl), cfg.kl_target))
 
 
 def train_ppo(

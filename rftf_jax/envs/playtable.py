@@ -343,22 +343,17 @@ class PlaytableEnv:
         for s, lay in enumerate(all_layouts):
             mocap[s, self._mount_mocap] = lay.mounts
         self._layouts = all_layouts
-        self._scene_mocap = jnp.asarray(mocap, dtype=jnp.float32)
+        self._scene_mocap = _f32(mocap)
         # The model fields that differ per scene, taken from each scene's native model (`mj_model_for`)
         # so that the MJX batch and the native checks share one definition.
         natives = [self.mj_model_for(s) for s in layouts.SCENES]
-        self._scene_model_fields = {
-            f: jnp.asarray(np.stack([getattr(n, f) for n in natives]), jnp.float32) for f in _SCENE_FIELDS
-        }
+        fields = {f: np.stack([getattr(n, f) for n in natives]) for f in _SCENE_FIELDS}
         # mjx.Model keeps a geom's box as [centre, half extents], MjModel as one row of 6
-        self._scene_model_fields["geom_aabb"] = self._scene_model_fields["geom_aabb"].reshape(
-            4, m.ngeom, 2, 3
-        )
-        self._scene_regions = jnp.asarray(np.stack([lay.regions for lay in all_layouts]), jnp.float32)
-        self._scene_block_half = jnp.asarray(
-            np.stack([lay.block_half_sizes for lay in all_layouts]), jnp.float32
-        )
-        self._subset_ids = jnp.asarray([layouts.SCENES.index(s) for s in self.scenes], jnp.int32)
+        fields["geom_aabb"] = fields["geom_aabb"].reshape(4, m.ngeom, 2, 3)
+        self._scene_model_fields = {f: _f32(x) for f, x in fields.items()}
+        self._scene_regions = _f32(np.stack([lay.regions for lay in all_layouts]))
+        self._scene_block_half = _f32(np.stack([lay.block_half_sizes for lay in all_layouts]))
+        self._subset_ids = jnp.asarray(np.asarray([layouts.SCENES.index(s) for s in self.scenes], np.int32))
 
         # On this process's own device: the default, jax.devices()[0], belongs to process 0 in a
         # multi-host run and cannot be closed over elsewhere.
@@ -371,7 +366,7 @@ class PlaytableEnv:
         if impl == "warp":
             sizes = {"naconmax": 32 * self.config.warp_max_envs, "njmax": 400}
         self._data0 = mjx.make_data(m, device=device, impl=impl, **sizes)
-        self._qpos0 = jnp.asarray(m.qpos0, jnp.float32)
+        self._qpos0 = _f32(m.qpos0)
         if impl == "warp":
             self._mjx_model = _quiet_iteration_warnings(self._mjx_model)
 
@@ -729,6 +724,13 @@ class PlaytableEnv:
             scene_obs=scene_obs,
             layout=d.geom_xpos[self._handle_geom].reshape(-1),
         )
+
+
+def _f32(x) -> jax.Array:
+    """A host array as a float32 device array, cast on the host: `jnp.asarray(x, jnp.float32)` of a
+    float64 array casts on the device, a program compiled per shape (dozens at a run's start, each
+    a GPU compile)."""
+    return jnp.asarray(np.asarray(x, np.float32))
 
 
 def _quiet_iteration_warnings(model):

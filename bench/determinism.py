@@ -23,6 +23,9 @@ import time
 
 import benchlib  # puts the repo root on sys.path
 
+# what a call's episodes are compared and digested by
+FIELDS = ("robot_obs", "scene_obs", "length", "success")
+
 
 def compare(a, b) -> dict:
     """Episodes a, b (rollout.Episode, leading axis envs) -> how far b is from a."""
@@ -30,7 +33,7 @@ def compare(a, b) -> dict:
 
     out = {"identical": True, "envs_differing": 0}
     differs = None
-    for name in ("robot_obs", "scene_obs", "length", "success"):
+    for name in FIELDS:
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         same = x == y
         if not same.all():
@@ -51,7 +54,7 @@ def digest(eps) -> str:
     import numpy as np
 
     h = hashlib.sha256()
-    for name in ("robot_obs", "scene_obs", "length", "success"):
+    for name in FIELDS:
         h.update(np.ascontiguousarray(np.asarray(getattr(eps, name))).tobytes())
     return h.hexdigest()
 

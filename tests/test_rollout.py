@@ -86,11 +86,13 @@ def test_s0_is_the_settled_reset_state(episodes):
     assert np.asarray(settled.step).tolist() == [0, 0]
     # the light reset has no contacts of its own; settled, it holds every leaf of the full one
     assert not np.asarray(light.info.contacts).any() and np.asarray(settled.info.contacts).any()
-    for path, want in jax.tree_util.tree_flatten_with_path(settled)[0]:
-        got = from_light
-        for k in path:
-            got = getattr(got, k.name)
-        np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=jax.tree_util.keystr(path))
+    jax.tree_util.tree_map_with_path(
+        lambda path, got, want: np.testing.assert_array_equal(
+            np.asarray(got), np.asarray(want), err_msg=jax.tree_util.keystr(path)
+        ),
+        from_light,
+        settled,
+    )
 
 
 class _Wrapped:

@@ -30,7 +30,6 @@ import sys  # noqa: E402
 
 import benchlib  # noqa: E402  (puts the repo root on sys.path)
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 GOAL_S = 60.0
@@ -119,8 +118,8 @@ def main(argv=None) -> int:
             # make_evaluator's run passes () as the parameters
             prm = lead[0] if lead else ()
             keys, k_rest = evaluate.chain_keys(key, setups[0].shape[0])
-            lengths = jnp.full(setups[0].shape, evaluate.CHAIN_LENGTH, jnp.int32)
-            phrasings = jnp.full(setups[2].shape, -1, jnp.int32)
+            lengths = jax.device_put(np.full(setups[0].shape, evaluate.CHAIN_LENGTH, np.int32))
+            phrasings = jax.device_put(np.full(setups[2].shape, -1, np.int32))
             begin_c = begin.lower(prm, keys, *setups, lengths, phrasings).compile()
             cs = begin_c(prm, keys, *setups, lengths, phrasings)
             chunk_c = chunk.lower(prm, cs, jax.random.split(k_rest)[1]).compile()

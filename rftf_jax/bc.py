@@ -327,7 +327,7 @@ def policy(params: dict, mcfg: models.ModelConfig, sample: bool = False):
     do (the key comes from the rollout)."""
     if mcfg.history != 1:
         raise ValueError("the policy needs history 1 here (longer histories need a frame buffer)")
-    table = jnp.asarray(instructions.embedding_table())
+    table = jax.device_put(instructions.embedding_table())
 
     def init(key, task_id, state):
         return ()

@@ -131,6 +131,7 @@ def make_evaluator(env: PlaytableEnv, init: PolicyInit, act: PolicyAct, max_step
     return run_chains
 
 
+@functools.partial(jax.jit, static_argnums=1)  # one program, not three eager splits
 def chain_keys(key: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
     """(keys [n, 2], key): the per-chain keys (each chain's reset and phrasings) that an evaluator's
     `run` derives from one key, and the key it goes on to step with. Passing the keys of replicas of
@@ -142,7 +143,7 @@ def chain_keys(key: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
 def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
     """(begin, step): the jitted batched start of N chains and one control step of all N (the key
     split into one per chain), shared by the evaluator's chunks and `make_chain_stepper`."""
-    eval_ids, eval_counts = (jnp.asarray(x) for x in instructions.phrasing_index("eval"))
+    eval_ids, eval_counts = jax.device_put(instructions.phrasing_index("eval"))
 
     def start(params, key, scene_id, codes, tasks, length, phrasings):
         init, _ = policy_fn(params)
@@ -266,8 +267,11 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
             keys, key = key, jax.random.fold_in(key[0], 1)
         else:
             keys, key = chain_keys(key, scene_ids.shape[0])
-        lengths = jnp.full(scene_ids.shape, CHAIN_LENGTH, jnp.int32) if lengths is None else lengths
-        phrasings = jnp.full(tasks.shape, -1, jnp.int32) if phrasings is None else phrasings
+        # defaults made on the host: an eager jnp.full compiles a program per shape
+        if lengths is None:
+            lengths = jax.device_put(np.full(scene_ids.shape, CHAIN_LENGTH, np.int32))
+        if phrasings is None:
+            phrasings = jax.device_put(np.full(tasks.shape, -1, np.int32))
         cs = begin(
             params,
             keys,
@@ -279,14 +283,15 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
         )
         t0 = time.perf_counter()
         # one chunk of max_steps per subtask of the longest chain, and enough for the settling steps
-        chunks = int(jnp.max(cs.length)) + -(-rollout.SETTLE_STEPS // max_steps)
+        # host-side reductions: an eager jnp.max/sum/all would compile a program each
+        chunks = int(np.asarray(cs.length).max()) + -(-rollout.SETTLE_STEPS // max_steps)
         ran = 0
         for _ in range(chunks):
             key, k = jax.random.split(key)
             cs, t = chunk(params, cs, k)
             ran += int(t)
             if progress:
-                done = int(jnp.sum(cs.done))
+                done = int(np.asarray(cs.done).sum())
                 print(
                     f"\r  steps {ran}/{chunks * max_steps}  "
                     f"chains ended {done}/"
@@ -294,7 +299,7 @@ def make_chain_evaluator(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int 
                     end="",
                     flush=True,
                 )
-            if bool(jnp.all(cs.done)):
+            if bool(np.asarray(cs.done).all()):
                 break
         if progress:
             print()
@@ -383,4 +388,4 @@ def eval_setups(num: int, scene: str):
     """CALVIN's first `num` evaluation chains in one scene: scene ids [N], init codes [N, 8], tasks [N, 5]."""
     codes, tasks = chains.eval_sequences_arrays(num)
     sid = PlaytableEnv.scene_id(scene)
-    return jnp.full(codes.shape[0], sid, jnp.int32), jnp.asarray(codes), jnp.asarray(tasks)
+    return jax.device_put((np.full(codes.shape[0], sid, np.int32), codes, tasks))

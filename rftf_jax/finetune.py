@@ -139,15 +139,16 @@ def make_train_iteration(
       must divide them); the state then goes in replicated on it (`parallel.replicate`) and comes
       out so, as do the metrics.
     """
-    table = jnp.asarray(instructions.embedding_table())
-    phr_ids, phr_counts = (jnp.asarray(x) for x in instructions.phrasing_index("train"))
-    codes = jnp.asarray(symbolic.initial_state_codes())
+    # host tables go in with device_put: jnp.asarray of a host array compiles a program per shape
+    table = jax.device_put(instructions.embedding_table())
+    phr_ids, phr_counts = jax.device_put(instructions.phrasing_index("train"))
+    codes = jax.device_put(symbolic.initial_state_codes())
     applicable = symbolic.initial_applicability_table()
     if cfg.tasks is not None:
         applicable = applicable & symbolic.task_mask(cfg.tasks)[None, :]
         if not applicable.any():
             raise ValueError(f"none of the tasks {list(cfg.tasks)} is applicable at reset")
-    applicable = jnp.asarray(applicable)
+    applicable = jax.device_put(applicable)
     weights = scene_weights(scene_ids)
     n_steps = cfg.num_envs * cfg.horizon
     if n_steps % cfg.minibatches:
@@ -276,7 +277,8 @@ def make_train_iteration(
             rep = parallel.replicated(mesh)
             jitted = jax.jit(iteration, donate_argnums=0, in_shardings=rep, out_shardings=rep)
         _JITTED[memo_key] = (jitted, env, mesh)  # env and mesh held so their ids stay theirs
-    return _Bound(_JITTED[memo_key][0], (weights, jnp.bool_(cfg.dense), jnp.float32(cfg.lr)))
+    args = jax.device_put((weights, np.bool_(cfg.dense), np.float32(cfg.lr)))
+    return _Bound(_JITTED[memo_key][0], args)
 
 
 _JITTED: dict = {}
@@ -294,7 +296,7 @@ def scene_weights(scene_ids, num_scenes: int = len(layouts.SCENES)) -> jax.Array
         raise ValueError(f"scene ids must be in 0..{num_scenes - 1}, got {ids}")
     weights = np.zeros(num_scenes, np.float32)
     weights[ids] = 1.0 / len(set(ids))
-    return jnp.asarray(weights)
+    return jax.device_put(weights)
 
 
 class _Bound:

@@ -353,7 +353,8 @@ class PlaytableEnv:
         self._scene_model_fields = {f: _f32(x) for f, x in fields.items()}
         self._scene_regions = _f32(np.stack([lay.regions for lay in all_layouts]))
         self._scene_block_half = _f32(np.stack([lay.block_half_sizes for lay in all_layouts]))
-        self._subset_ids = jnp.asarray(np.asarray([layouts.SCENES.index(s) for s in self.scenes], np.int32))
+        subset = [layouts.SCENES.index(s) for s in self.scenes]
+        self._subset_ids = jax.device_put(np.asarray(subset, np.int32))
 
         # On this process's own device: the default, jax.devices()[0], belongs to process 0 in a
         # multi-host run and cannot be closed over elsewhere.
@@ -727,10 +728,11 @@ class PlaytableEnv:
 
 
 def _f32(x) -> jax.Array:
-    """A host array as a float32 device array, cast on the host: `jnp.asarray(x, jnp.float32)` of a
-    float64 array casts on the device, a program compiled per shape (dozens at a run's start, each
-    a GPU compile)."""
-    return jnp.asarray(np.asarray(x, np.float32))
+    """A host array as a float32 device array, cast on the host and copied with `jax.device_put`:
+    `jnp.asarray(x, jnp.float32)` of a float64 array casts on the device, and since jax 0.10 even
+    `jnp.asarray` of a float32 host array compiles a (trivial) program per shape, dozens at a run's
+    start, each a GPU compile."""
+    return jax.device_put(np.asarray(x, np.float32))
 
 
 def _quiet_iteration_warnings(model):

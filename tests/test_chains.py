@@ -3,7 +3,8 @@
 """CALVIN's 1000 evaluation chains: exact reproduction, validity, determinism, RNG hygiene.
 
 Generating the 1000 chains takes ~10 s (CALVIN's rejection loop draws ~7e6 candidate chains), so
-the module fixture starts the cross-process run first and generates in this process meanwhile.
+the module fixture starts the cross-process run first and generates in this process meanwhile. Both
+run the generator itself; `eval_sequences()` reads the shipped file, which the tests compare with it.
 """
 
 import hashlib
@@ -26,7 +27,7 @@ GOLDEN_SHA256 = "840cb992c69ce9b6d59f6020966b6300c15233f8e0b9667b6486c1962424d30
 _CHILD = (
     "import hashlib, json;"
     "from rftf_jax.tasks import chains;"
-    "print(hashlib.sha256(json.dumps(chains.eval_sequences()).encode()).hexdigest())"
+    "print(hashlib.sha256(json.dumps(chains.eval_sequences(1000, generate=True)).encode()).hexdigest())"
 )
 
 
@@ -46,7 +47,7 @@ def generated():
         text=True,
     )
     try:
-        pairs = chains.eval_sequences()
+        pairs = chains.eval_sequences(1000, generate=True)
         out, err = child.communicate(timeout=600)
     finally:
         child.kill()
@@ -104,8 +105,8 @@ def test_golden_hash_and_identical_across_processes(generated):
 
 def test_identical_across_calls_and_cache_is_safe(generated):
     pairs, _ = generated
-    again = chains.eval_sequences()
-    assert again == pairs
+    again = chains.eval_sequences()  # the shipped file
+    assert again == pairs, "data/eval_sequences_1000.npz is stale: python scripts/write_eval_sequences.py"
     again[0][0]["led"] = 0  # callers get copies
     assert chains.eval_sequences()[0][0]["led"] == 1
 
@@ -120,6 +121,18 @@ def test_arrays_match(generated):
         assert tuple(symbolic.TASK_NAMES[t] for t in task_ids[row]) == tasks
     with pytest.raises(ValueError):
         codes[0, 0] = 0  # read-only
+
+
+def test_shipped_file_ignored_when_it_does_not_match(tmp_path):
+    assert chains._load_shipped(tmp_path / "missing.npz") is None
+    with np.load(chains.SHIPPED_PATH) as f:
+        fields = dict(f)
+    assert chains._load_shipped(chains.SHIPPED_PATH) is not None
+    renamed = {**fields, "task_names": fields["task_names"][::-1]}
+    np.savez(tmp_path / "renamed.npz", **renamed)
+    assert chains._load_shipped(tmp_path / "renamed.npz") is None
+    np.savez(tmp_path / "keys.npz", **{**fields, "state_keys": fields["state_keys"][:-1]})
+    assert chains._load_shipped(tmp_path / "keys.npz") is None
 
 
 def test_numpy_global_rng_not_disturbed():

@@ -16,11 +16,18 @@ CALVIN runs step 3 in a ``ProcessPoolExecutor`` (each worker reseeds the global 
 ``i``) inside ``temp_seed(0)``, so the shuffle in the parent process sees a freshly seeded-0
 generator. Here each step uses its own ``np.random.RandomState(seed)``, whose stream is the one the
 global generator gives after ``np.random.seed(seed)``; NumPy's global generator is never touched.
+
+The rejection loop draws ~7e6 candidate chains (about 9 s of host Python, paid by every evaluation
+process before its first step), so CALVIN's 1000 chains also ship as ``data/eval_sequences_1000.npz``,
+written by ``python scripts/write_eval_sequences.py`` from :func:`generate_eval_sequences`. The file is used
+only while its state keys and task names match :mod:`rftf_jax.tasks.symbolic`'s; tests/test_chains.py
+regenerates the chains and checks the file against them and CALVIN's golden hash.
 """
 
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import numpy as np
 
@@ -28,6 +35,7 @@ from rftf_jax.tasks import symbolic
 
 CHAIN_LENGTH = 5
 NUM_EVAL_SEQUENCES = 1000
+SHIPPED_PATH = Path(__file__).resolve().parent / "data" / f"eval_sequences_{NUM_EVAL_SEQUENCES}.npz"
 
 
 def check_chain(state: dict, tasks: tuple[str, ...] | list[str]) -> bool:
@@ -73,8 +81,9 @@ def _chains_for_state(
     return chains
 
 
-@functools.lru_cache(maxsize=8)
-def _eval_sequences_frozen(num: int) -> tuple[tuple[tuple, tuple[str, ...]], ...]:
+def generate_eval_sequences(num: int) -> tuple[tuple[tuple, tuple[str, ...]], ...]:
+    """CALVIN's generator itself (module docstring, steps 1-4), never the shipped file: ``num``
+    (state values in STATE_KEYS order, task names) pairs."""
     if num < 0:
         raise ValueError(f"num must be >= 0, got {num}")
     states = symbolic.initial_states()
@@ -92,17 +101,66 @@ def _eval_sequences_frozen(num: int) -> tuple[tuple[tuple, tuple[str, ...]], ...
     return tuple(pairs)
 
 
-def eval_sequences(num: int = NUM_EVAL_SEQUENCES) -> tuple[tuple[dict, tuple[str, ...]], ...]:
+def _load_shipped(path: Path = SHIPPED_PATH) -> tuple[tuple[tuple, tuple[str, ...]], ...] | None:
+    """The shipped chains as :func:`generate_eval_sequences` gives them, or None where the file is
+    missing or was written for other state keys or task names."""
+    if not path.exists():
+        return None
+    with np.load(path) as f:
+        if list(f["state_keys"]) != list(symbolic.STATE_KEYS) or list(f["task_names"]) != list(
+            symbolic.TASK_NAMES
+        ):
+            return None
+        codes, task_ids = f["codes"], f["task_ids"]
+    return tuple(
+        (
+            tuple(symbolic.decode_state(c)[k] for k in symbolic.STATE_KEYS),
+            tuple(symbolic.TASK_NAMES[t] for t in tasks),
+        )
+        for c, tasks in zip(codes, task_ids.tolist(), strict=True)
+    )
+
+
+def write_shipped(path: Path = SHIPPED_PATH) -> Path:
+    """Regenerates CALVIN's 1000 chains and writes them to ``path`` (the shipped file by default)."""
+    pairs = generate_eval_sequences(NUM_EVAL_SEQUENCES)
+    codes = np.stack(
+        [symbolic.encode_state(dict(zip(symbolic.STATE_KEYS, v, strict=True))) for v, _ in pairs]
+    )
+    task_ids = np.array([[symbolic.task_id(t) for t in chain] for _, chain in pairs], np.int32)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(
+        tmp,
+        codes=codes,
+        task_ids=task_ids,
+        state_keys=np.array(symbolic.STATE_KEYS),
+        task_names=np.array(symbolic.TASK_NAMES),
+    )
+    tmp.replace(path)
+    return path
+
+
+@functools.lru_cache(maxsize=8)
+def _eval_sequences_frozen(num: int, generate: bool = False) -> tuple[tuple[tuple, tuple[str, ...]], ...]:
+    shipped = _load_shipped() if num == NUM_EVAL_SEQUENCES and not generate else None
+    return shipped if shipped is not None else generate_eval_sequences(num)
+
+
+def eval_sequences(
+    num: int = NUM_EVAL_SEQUENCES, generate: bool = False
+) -> tuple[tuple[dict, tuple[str, ...]], ...]:
     """CALVIN's ``num`` evaluation (initial state, task chain) pairs, in CALVIN's order.
 
-    The result is computed once per ``num`` and cached; each call returns a fresh tuple whose state
-    dicts are new copies, so callers may modify them without touching the cache. CALVIN's chains for
-    ``num != 1000`` are not a prefix of the 1000 (the per-state counts and the shuffle differ), and
-    for ``num < 192`` only the first ``num`` initial states get a chain.
+    The result is computed once per ``num`` and cached (for 1000, read from the shipped file unless
+    ``generate``, which runs CALVIN's generator regardless); each call returns a fresh tuple whose
+    state dicts are new copies, so callers may modify them without touching the cache. CALVIN's
+    chains for ``num != 1000`` are not a prefix of the 1000 (the per-state counts and the shuffle
+    differ), and for ``num < 192`` only the first ``num`` initial states get a chain.
     """
     return tuple(
         (dict(zip(symbolic.STATE_KEYS, values, strict=True)), chain)
-        for values, chain in _eval_sequences_frozen(num)
+        for values, chain in _eval_sequences_frozen(num, generate)
     )
 
 

@@ -312,6 +312,22 @@ def test_eval_chains_precompiles_the_evaluator_it_runs(tmp_path):
     assert result["steps_run"] == SETTLE_STEPS + 4
 
 
+def test_eager_compile_counts_each_ways_programs(tmp_path):
+    """bench/eager_compile.py: device_put of new shapes compiles nothing, an eager cast one program
+    a shape; the JSON has a row per way."""
+    import subprocess
+
+    out = tmp_path / "eager.json"
+    argv = ["--shapes", "3", "--out", str(out)]
+    done = subprocess.run([sys.executable, str(BENCH / "eager_compile.py"), *argv],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = {r["way"]: r for r in json.loads(out.read_text())["rows"]}
+    assert rows["jax.device_put"]["backend_compiles"] == 0
+    assert rows["device_put + astype(bfloat16)"]["backend_compiles"] == 3
+    assert all(r["shapes"] == 3 and r["ms_each"] >= 0 for r in rows.values())
+
+
 def test_expert_chains_reports_every_failure(tmp_path):
     """bench/expert_chains.py at 2 chains x 3 steps a subtask: nothing can succeed that fast, so each
     chain fails its first subtask, and each failure is reported with the state it failed in."""

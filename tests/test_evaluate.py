@@ -158,3 +158,25 @@ def test_chains_start_from_the_settled_reset(completed):
     np.testing.assert_allclose(cs.env.data.qpos, settled.data.qpos, atol=1e-6)
     np.testing.assert_allclose(cs.start_info.block_pos, settled.info.block_pos, atol=1e-6)
     np.testing.assert_allclose(cs.env.info.block_pos, settled.info.block_pos, atol=1e-6)
+
+
+def test_setup_tables_and_chain_keys_compile_no_eager_programs():
+    """The evaluator's host tables go in with device_put (an eager jnp.asarray of a host array is a
+    compile per shape since jax 0.10, each an LLVM and ptxas run on a GPU) and chain_keys is one
+    jitted program: a second call with the same shapes compiles nothing."""
+    compiles = []
+
+    def listen(name, duration, **kw):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        evaluate.chain_keys(jax.random.PRNGKey(0), 7)  # compiles once
+        compiles.clear()
+        setups = evaluate.eval_setups(5, "D")
+        keys, _ = evaluate.chain_keys(jax.random.PRNGKey(1), 7)
+        assert keys.shape == (7, 2) and [s.shape for s in setups] == [(5,), (5, 8), (5, 5)]
+        assert compiles == []
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The cold 60 s benchmarks (bench/finetune_budget.py and bench/eval_chains.py at the paper's size, JAX
+# implementation, compilation cache off) for this tree ("new") against an older commit ("old"), one
+# process at a time on the same GPU machine ($OUT set). Here, in the repo root, before the call:
+#   rm -rf oldcode && mkdir oldcode && git archive REV rftf_jax bench scenes | tar xf - -C oldcode
+# (1.2 MB, untracked: it travels with the tree). On the machine, after the wheel install:
+#   JOBS="budget:new budget:old eval:new eval:old" LIMIT=135 bash scripts/gpu_ab.sh
+# The old code runs with PYTHONPATH=/tmp/site only, so bench/benchlib.py puts oldcode/ first on
+# sys.path. Also runs bench/eager_compile.py (the cost of one eager small program on this device).
+# Session 41 (one H100, REV=cbd4211 against 4c23c00, whose small.py forerunner of eager_compile.py ran): budget new
+# 109.7 s, old 117.2 s; eval new 138.8 s (old not run: the session's device time ran out).
+set -u
+export RFTF_MJX_IMPL=jax PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+L=${LIMIT:-140}
+python bench/eager_compile.py --out "$OUT/eager_compile.json"
+for job in ${JOBS:-budget:new budget:old eval:new eval:old}; do
+  IFS=: read -r what root <<<"$job"
+  pp=/tmp/site:$PWD dir=$PWD
+  [ "$root" = old ] && pp=/tmp/site dir=$PWD/oldcode
+  case $what in
+    budget) cmd=("$dir/bench/finetune_budget.py" --episodes 1000 --num-envs 1000 --horizon 360) ;;
+    eval) cmd=("$dir/bench/eval_chains.py" --num-sequences 1000 --max-steps 360) ;;
+    *) echo "unknown job $job (budget:new, eval:old, ...)"; continue ;;
+  esac
+  t0=$SECONDS
+  PYTHONPATH=$pp timeout "$L" python "${cmd[@]}" --out "$OUT/${what}_$root.json" >"$OUT/${what}_$root.log" 2>&1
+  echo "== $what $root: exit $? after $((SECONDS - t0)) s"; tail -n 1 "$OUT/${what}_$root.log"
+done

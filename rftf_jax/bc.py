@@ -302,17 +302,24 @@ def load_policy(directory, step: int | None = None) -> tuple[dict, models.ModelC
 
         ff = {f.name for f in dataclasses.fields(finetune.FinetuneConfig)}
         fcfg = finetune.FinetuneConfig(**{k: v for k, v in saved.items() if k in ff})
-        policy = models.init_policy(jax.random.PRNGKey(0), mcfg)
-        value = models.init_value_from_policy(jax.random.PRNGKey(0), policy, mcfg)
-        target = finetune.init_state(fcfg, policy, value, jax.random.PRNGKey(0))
-        return checkpoint.restore(directory, target, step=step).params, mcfg
+
+        def target_state():
+            policy = models.init_policy(jax.random.PRNGKey(0), mcfg)
+            value = models.init_value_from_policy(jax.random.PRNGKey(0), policy, mcfg)
+            return finetune.init_state(fcfg, policy, value, jax.random.PRNGKey(0))
+
+        # shapes only: initialising real parameters to restore into would compile and run the init
+        return checkpoint.restore(directory, jax.eval_shape(target_state), step=step).params, mcfg
     saved = {**_OLD_OPTIMIZER, **saved}
     cfg = BCConfig(**{k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(BCConfig)}
                       and k != "model"}, model=mcfg)  # fmt: skip
     tx = make_optimizer(cfg)
-    params = models.init_policy(jax.random.PRNGKey(0), mcfg)
-    target = checkpoint.TrainState(params, tx.init(params), jnp.int32(0), jax.random.PRNGKey(0))
-    return checkpoint.restore(directory, target, step=step).params, mcfg
+
+    def target_state():
+        params = models.init_policy(jax.random.PRNGKey(0), mcfg)
+        return checkpoint.TrainState(params, tx.init(params), jnp.int32(0), jax.random.PRNGKey(0))
+
+    return checkpoint.restore(directory, jax.eval_shape(target_state), step=step).params, mcfg
 
 
 def greedy_policy(params: dict, mcfg: models.ModelConfig):

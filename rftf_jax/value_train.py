@@ -241,9 +241,12 @@ def load_value(directory, step: int | None = None) -> tuple[dict, models.ModelCo
         raise ValueError(f"{directory} is not a value-model checkpoint (stage {saved.get('stage')!r})")
     mcfg = models.ModelConfig.from_dict(saved["model"])
     cfg = ValueTrainConfig(lr=saved["lr"], model=mcfg)
-    base = models.init_policy(jax.random.PRNGKey(0), mcfg)
-    params = models.init_value_from_policy(jax.random.PRNGKey(0), base, mcfg)
-    target = checkpoint.TrainState(
-        params, optax.adam(cfg.lr).init(params), jnp.int32(0), jax.random.PRNGKey(0)
-    )
-    return checkpoint.restore(directory, target, step=step).params, mcfg
+
+    def target_state():  # shapes only (jax.eval_shape): no init compiled or run to restore into
+        base = models.init_policy(jax.random.PRNGKey(0), mcfg)
+        params = models.init_value_from_policy(jax.random.PRNGKey(0), base, mcfg)
+        return checkpoint.TrainState(
+            params, optax.adam(cfg.lr).init(params), jnp.int32(0), jax.random.PRNGKey(0)
+        )
+
+    return checkpoint.restore(directory, jax.eval_shape(target_state), step=step).params, mcfg

@@ -240,3 +240,26 @@ def test_the_sampling_policy_draws_bins_and_the_greedy_one_does_not():
     assert (fixed == fixed[0]).all() and len({tuple(a) for a in drawn[:, :6]}) == 4
     centres = np.asarray(distributions.bin_centers())
     assert np.isin(drawn[:, :6], centres).all() and np.isin(drawn[:, 6], [-1.0, 1.0]).all()
+
+
+def test_loading_a_checkpoint_compiles_nothing(dataset, tmp_path):
+    """The restore target is shapes only (jax.eval_shape), so loading compiles and runs no model init
+    (on this CPU 5-6 s and 22 programs a load before; each a GPU compile there). Counted as programs
+    lowered, which the persistent compilation cache cannot hide. Last in the file: it clears the
+    process's compiled functions."""
+    bc.train_bc(bc.BCConfig(**{**CFG.__dict__, "steps": 2}), dataset, tmp_path / "p", progress=False)
+    lowered = []
+
+    def listen(name, duration, **kw):
+        if name == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+            lowered.append(name)
+
+    jax.clear_caches()  # the init compiled earlier in this process would otherwise hide a compile
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        params, _ = bc.load_policy(tmp_path / "p")
+        jax.block_until_ready(params)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert lowered == []
+    assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(params))

@@ -2,7 +2,10 @@
 
 import dataclasses
 import json
+import os
 import shutil
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -244,22 +247,22 @@ def test_the_sampling_policy_draws_bins_and_the_greedy_one_does_not():
 
 def test_loading_a_checkpoint_compiles_nothing(dataset, tmp_path):
     """The restore target is shapes only (jax.eval_shape), so loading compiles and runs no model init
-    (on this CPU 5-6 s and 22 programs a load before; each a GPU compile there). Counted as programs
-    lowered, which the persistent compilation cache cannot hide. Last in the file: it clears the
-    process's compiled functions."""
+    (on this CPU 5-6 s and 22 programs a load before; each a GPU compile there). Counted in a fresh
+    process as programs lowered, which neither this process's compiled functions nor the persistent
+    compilation cache can hide."""
+    import subprocess
+
     bc.train_bc(bc.BCConfig(**{**CFG.__dict__, "steps": 2}), dataset, tmp_path / "p", progress=False)
-    lowered = []
-
-    def listen(name, duration, **kw):
-        if name == "/jax/core/compile/jaxpr_to_mlir_module_duration":
-            lowered.append(name)
-
-    jax.clear_caches()  # the init compiled earlier in this process would otherwise hide a compile
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        params, _ = bc.load_policy(tmp_path / "p")
-        jax.block_until_ready(params)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
-    assert lowered == []
-    assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(params))
+    child = (
+        "import jax, sys; from rftf_jax import bc; lowered = [];"
+        "jax.monitoring.register_event_duration_secs_listener(lambda name, d, **kw: lowered.append(name)"
+        " if name == '/jax/core/compile/jaxpr_to_mlir_module_duration' else None);"
+        "params, _ = bc.load_policy(sys.argv[1]); jax.block_until_ready(params);"
+        "assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(params));"
+        "print('lowered', len(lowered))"
+    )
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    done = subprocess.run([sys.executable, "-c", child, str(tmp_path / "p")], capture_output=True, text=True,
+                          timeout=300, env=env)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split()[-2:] == ["lowered", "0"], done.stdout

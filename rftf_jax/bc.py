@@ -215,7 +215,7 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True, chunk: in
     if chunk < 1:
         raise ValueError(f"chunk must be at least 1, got {chunk}")
     ds = data.Dataset.open(data_path)
-    table = jnp.asarray(instructions.embedding_table())
+    table = jax.device_put(instructions.embedding_table())  # no eager program (see evaluate.eval_setups)
     tx = make_optimizer(cfg)
     key = jax.random.PRNGKey(cfg.seed)
     params = models.init_policy(key, cfg.model)

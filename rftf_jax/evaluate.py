@@ -324,14 +324,21 @@ def task_setups(key: jax.Array, episodes_per_task: int, scene_ids, tasks=None, s
     missing = [symbolic.TASK_NAMES[t] for t in tasks if not table[:, t].any()]
     if missing:
         raise ValueError(f"no CALVIN initial state admits {missing}")
-    codes = jnp.asarray(symbolic.initial_state_codes())
+    task_ids = np.repeat(np.asarray(tasks, np.int32), episodes_per_task)
+    host = (symbolic.initial_state_codes(), table[:, task_ids].T, np.asarray(scene_ids, np.int32), task_ids)
+    return _draw_task_setups(key, *jax.device_put(host), *jax.device_put(instructions.phrasing_index(split)))
+
+
+@jax.jit
+def _draw_task_setups(key, codes, applicable, scene_ids, task_ids, ids, counts):
+    """`task_setups`' random draws as one program (eagerly, each jnp op compiles its own).
+
+    applicable: bool [N, S], which initial states admit each episode's task.
+    """
     k_state, k_scene, k_phr = jax.random.split(key, 3)
-    task_ids = jnp.repeat(jnp.asarray(tasks, jnp.int32), episodes_per_task)
     # a uniform applicable state per episode: Gumbel-argmax over that task's applicable rows
-    logits = jnp.where(jnp.asarray(table)[:, task_ids].T, 0.0, -jnp.inf)
-    state_idx = jax.random.categorical(k_state, logits, axis=-1)
-    scenes = jax.random.choice(k_scene, jnp.asarray(scene_ids, jnp.int32), (task_ids.shape[0],))
-    ids, counts = instructions.phrasing_index(split)
+    state_idx = jax.random.categorical(k_state, jnp.where(applicable, 0.0, -jnp.inf), axis=-1)
+    scenes = jax.random.choice(k_scene, scene_ids, (task_ids.shape[0],))
     phrasing = instructions.sample_phrasing_ids(k_phr, task_ids, ids, counts)
     return scenes.astype(jnp.int32), codes[state_idx], task_ids, phrasing
 

@@ -166,7 +166,7 @@ def train_value(
         raise ValueError(f"dataset {data_path} has no successful training episodes")
     steps_per_epoch = cfg.steps_per_epoch or max(1, len(train_eps) // cfg.windows)
     total = steps_per_epoch * cfg.epochs
-    table = jnp.asarray(instructions.embedding_table())
+    table = jax.device_put(instructions.embedding_table())  # no eager program (see evaluate.eval_setups)
     tx = optax.adam(cfg.lr)
     key = jax.random.PRNGKey(cfg.seed)
     k_pol, k_val = jax.random.split(key)

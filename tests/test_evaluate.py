@@ -180,3 +180,23 @@ def test_setup_tables_and_chain_keys_compile_no_eager_programs():
         assert compiles == []
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def test_task_setups_draw_in_one_program():
+    """Single-task setups draw in one jitted program: another episode count compiles that program
+    again and nothing else (eagerly, each of its ~35 jnp ops compiled per shape)."""
+    compiles = []
+
+    def listen(name, duration, **kw):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(name)
+
+    key = jax.random.PRNGKey(0)
+    evaluate.task_setups(key, 2, [3])
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        setups = evaluate.task_setups(key, 3, [3])
+        n = 3 * len(set(setups[2].tolist()))
+        assert len(compiles) == 1 and setups[0].shape == setups[2].shape == (n,)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)

@@ -92,6 +92,28 @@ def compile_delta(before: dict) -> dict:
     }
 
 
+class Phases:
+    """Wall time and compile work of named phases of a benchmark's setup, in the order run.
+
+    with phases("env"): ...  then phases.table: {"env": {"s": ..., "backend_compile_s": ..., ...}, ...}
+    (device work a phase queues may finish in a later one, unless it blocks).
+    """
+
+    def __init__(self):
+        self.table: dict[str, dict] = {}
+
+    def __call__(self, name: str):
+        import contextlib
+
+        @contextlib.contextmanager
+        def timed():
+            before, t0 = compile_snapshot(), time.perf_counter()
+            yield
+            self.table[name] = {"s": round(time.perf_counter() - t0, 3), **compile_delta(before)}
+
+        return timed()
+
+
 # ---------------------------------------------------------------------------------------------------
 # Metadata
 

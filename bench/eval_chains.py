@@ -80,30 +80,36 @@ def main(argv=None) -> int:
 
     import_s = time.perf_counter() - T_START
     t0 = time.perf_counter()
-    env = make_env(args.scene, impl=args.impl, batch=args.num_sequences)
-    if args.policy == "expert":
-        from rftf_jax import experts
+    phases = benchlib.Phases()
+    with phases("env"):
+        env = make_env(args.scene, impl=args.impl, batch=args.num_sequences)
+    with phases("params"):
+        if args.policy == "expert":
+            from rftf_jax import experts
 
-        init, act = experts.as_policy()
-        mcfg, source = None, "scripted expert"
-    else:
-        if args.checkpoint:
-            params, mcfg = bc.load_policy(args.checkpoint)
+            init, act = experts.as_policy()
+            mcfg, source = None, "scripted expert"
         else:
-            mcfg = models.ModelConfig.tiny() if args.tiny else models.ModelConfig()
-            params = models.init_policy(jax.random.PRNGKey(args.seed), mcfg)
-        init, act = bc.greedy_policy(params, mcfg)
-        source = args.checkpoint or "random-init"
+            if args.checkpoint:
+                params, mcfg = bc.load_policy(args.checkpoint)
+            else:
+                mcfg = models.ModelConfig.tiny() if args.tiny else models.ModelConfig()
+                params = models.init_policy(jax.random.PRNGKey(args.seed), mcfg)
+            jax.block_until_ready(params)
+            init, act = bc.greedy_policy(params, mcfg)
+            source = args.checkpoint or "random-init"
     lead = ()  # the run's arguments before the key
-    if args.policy == "network" and hasattr(evaluate, "make_chain_evaluator"):
-        # parameters as an argument (one compile for every checkpoint), not as constants
-        run = evaluate.make_chain_evaluator(env, lambda prm: bc.greedy_policy(prm, mcfg), args.max_steps)
-        lead, evaluator = (params,), "make_chain_evaluator"
-    else:
-        run = evaluate.make_evaluator(env, init, act, max_steps=args.max_steps)
-        evaluator = "make_evaluator"
-    setups = evaluate.eval_setups(args.num_sequences, args.scene)
-    jax.block_until_ready(setups)
+    with phases("evaluator"):
+        if args.policy == "network" and hasattr(evaluate, "make_chain_evaluator"):
+            # parameters as an argument (one compile for every checkpoint), not as constants
+            run = evaluate.make_chain_evaluator(env, lambda prm: bc.greedy_policy(prm, mcfg), args.max_steps)
+            lead, evaluator = (params,), "make_chain_evaluator"
+        else:
+            run = evaluate.make_evaluator(env, init, act, max_steps=args.max_steps)
+            evaluator = "make_evaluator"
+    with phases("chains"):
+        setups = evaluate.eval_setups(args.num_sequences, args.scene)
+        jax.block_until_ready(setups)
     setup_s = time.perf_counter() - t0
 
     key = jax.random.PRNGKey(args.seed)
@@ -121,7 +127,9 @@ def main(argv=None) -> int:
             lengths = jax.device_put(np.full(setups[0].shape, evaluate.CHAIN_LENGTH, np.int32))
             phrasings = jax.device_put(np.full(setups[2].shape, -1, np.int32))
             begin_c = begin.lower(prm, keys, *setups, lengths, phrasings).compile()
-            cs = begin_c(prm, keys, *setups, lengths, phrasings)
+            # the jitted call, not begin_c's: with committed parameters (a checkpoint's) its outputs are
+            # committed as the run's are, and chunk's program is keyed on that too
+            cs = begin(prm, keys, *setups, lengths, phrasings)
             chunk_c = chunk.lower(prm, cs, jax.random.split(k_rest)[1]).compile()
             compile_info = {
                 "precompiled": True,
@@ -202,6 +210,7 @@ def main(argv=None) -> int:
             "precompile": round(precompile_s, 3),
             "run": round(run_s, 3),
         },
+        "setup_phases": phases.table,
         "compile": compile_info,
         "compile_in_run": run_compiles,
         "gate_wait_s": round(benchlib.GATE.waited_s, 3),

@@ -53,16 +53,20 @@ def main(argv=None) -> int:
 
     import_s = time.perf_counter() - T_START
     t0 = time.perf_counter()
-    env = make_env(args.scenes, impl=args.impl, batch=args.num_envs)
+    phases = benchlib.Phases()
+    with phases("env"):
+        env = make_env(args.scenes, impl=args.impl, batch=args.num_envs)
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(args.seed), 3)
-    if args.checkpoint:
-        from rftf_jax import bc
+    with phases("params"):
+        if args.checkpoint:
+            from rftf_jax import bc
 
-        policy, mcfg = bc.load_policy(args.checkpoint)
-    else:
-        mcfg = models.ModelConfig.tiny() if args.tiny else models.ModelConfig()
-        policy = models.init_policy(k1, mcfg)
-    value = models.init_value_from_policy(k2, policy, mcfg)
+            policy, mcfg = bc.load_policy(args.checkpoint)
+        else:
+            mcfg = models.ModelConfig.tiny() if args.tiny else models.ModelConfig()
+            policy = models.init_policy(k1, mcfg)
+        value = models.init_value_from_policy(k2, policy, mcfg)
+        jax.block_until_ready((policy, value))
     base = finetune.FinetuneConfig()
     n = args.num_envs * args.horizon
     cfg = finetune.FinetuneConfig(
@@ -72,9 +76,11 @@ def main(argv=None) -> int:
         minibatches=minibatches_for(n, args.minibatches or base.minibatches, None),
     )
     scene_ids = [PlaytableEnv.scene_id(s) for s in env.scenes]
-    step = finetune.make_train_iteration(env, cfg, mcfg, scene_ids)
-    state = finetune.init_state(cfg, policy, value, k3)
-    jax.block_until_ready(state)
+    with phases("iteration"):
+        step = finetune.make_train_iteration(env, cfg, mcfg, scene_ids)
+    with phases("state"):
+        state = finetune.init_state(cfg, policy, value, k3)
+        jax.block_until_ready(state)
     setup_s = time.perf_counter() - t0
 
     before = benchlib.compile_snapshot()
@@ -134,6 +140,7 @@ def main(argv=None) -> int:
             "compile": round(compile_s, 3),
             "run": round(run_s, 3),
         },
+        "setup_phases": phases.table,
         "compile_events": compile_events,
         "gate_wait_s": round(benchlib.GATE.waited_s, 3),
         "end_to_end_s": round(end_to_end_s, 3),

@@ -196,8 +196,10 @@ def _chain_fns(env: PlaytableEnv, policy_fn: PolicyFn, max_steps: int):
         )  # fmt: skip
 
     # One start program for every call: per-chain keys [N, 2] (one key is split outside), lengths and
-    # phrasings always given; each variant compiled anew.
-    @jax.jit
+    # phrasings always given; each variant compiled anew. keep_unused: a greedy policy's start reads
+    # no parameters, and pruned ones would leave the outputs uncommitted beside committed (restored)
+    # parameters, while chunk's outputs are committed: chunk's program, keyed on that, compiled twice.
+    @functools.partial(jax.jit, keep_unused=True)
     def begin(params, keys, scene_ids, codes, tasks, lengths, phrasings):
         env.check_batch(scene_ids.shape[0])
         fn = jax.vmap(start, in_axes=(None, 0, 0, 0, 0, 0, 0))

@@ -5,6 +5,9 @@
 #   rm -rf oldcode && mkdir oldcode && git archive REV rftf_jax bench scenes | tar xf - -C oldcode
 # (1.2 MB, untracked: it travels with the tree). On the machine, after the wheel install:
 #   JOBS="budget:new budget:old eval:new eval:old" LIMIT=135 bash scripts/gpu_ab.sh
+# A job "eval:new:ckpt" starts from the checkpoint $CKPT (default /tmp/random_policy, which the script
+# writes with bench/random_policy.py when it is missing: a random paper policy) instead of initialising
+# parameters in the timed process, as eval.py and train.py's evaluations do.
 # The old code runs with PYTHONPATH=/tmp/site only, so bench/benchlib.py puts oldcode/ first on
 # sys.path. Also runs bench/eager_compile.py (the cost of one eager small program on this device).
 # Session 41 (one H100, REV=cbd4211 against 4c23c00, whose small.py forerunner of eager_compile.py ran): budget new
@@ -15,7 +18,13 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 L=${LIMIT:-140}
 python bench/eager_compile.py --out "$OUT/eager_compile.json"
 for job in ${JOBS:-budget:new budget:old eval:new eval:old}; do
-  IFS=: read -r what root <<<"$job"
+  IFS=: read -r what root ck <<<"$job"
+  extra=() tag=${what}_$root
+  if [ -n "$ck" ]; then
+    CKPT=${CKPT:-/tmp/random_policy} tag=${tag}_ckpt
+    [ -d "$CKPT" ] || PYTHONPATH=/tmp/site:$PWD python bench/random_policy.py --out "$CKPT"
+    extra=(--checkpoint "$CKPT")
+  fi
   pp=/tmp/site:$PWD dir=$PWD
   [ "$root" = old ] && pp=/tmp/site dir=$PWD/oldcode
   case $what in
@@ -24,6 +33,6 @@ for job in ${JOBS:-budget:new budget:old eval:new eval:old}; do
     *) echo "unknown job $job (budget:new, eval:old, ...)"; continue ;;
   esac
   t0=$SECONDS
-  PYTHONPATH=$pp timeout "$L" python "${cmd[@]}" --out "$OUT/${what}_$root.json" >"$OUT/${what}_$root.log" 2>&1
-  echo "== $what $root: exit $? after $((SECONDS - t0)) s"; tail -n 1 "$OUT/${what}_$root.log"
+  PYTHONPATH=$pp timeout "$L" python "${cmd[@]}" "${extra[@]}" --out "$OUT/$tag.json" >"$OUT/$tag.log" 2>&1
+  echo "== $tag: exit $? after $((SECONDS - t0)) s"; tail -n 1 "$OUT/$tag.log"
 done

@@ -570,3 +570,23 @@ def test_sweep_seeds_pairs_runs_within_each_training_seed(tmp_path, capsys):
     with pytest.raises(SystemExit):  # the same seed's run twice
         sweep_seeds.main([str(tmp_path / "a.jsonl"), *argv])
     assert "two rows of 'dense', seed 0" in capsys.readouterr().err
+
+
+def test_random_policy_writes_a_loadable_checkpoint(tmp_path):
+    """bench/random_policy.py: a BC checkpoint of the initialised parameters, which bc.load_policy
+    reads back as they were (benchmarks then start from a checkpoint as eval.py does); a second
+    write into the same folder is refused."""
+    import jax
+    import numpy as np
+    import random_policy
+
+    from rftf_jax import bc, models
+
+    out = str(tmp_path / "rp")
+    random_policy.main(["--out", out, "--tiny", "--seed", "3"])
+    params, mcfg = bc.load_policy(out)
+    assert mcfg == models.ModelConfig.tiny()
+    expect = models.init_policy(jax.random.PRNGKey(3), mcfg)
+    jax.tree.map(np.testing.assert_array_equal, params, expect)
+    with pytest.raises(SystemExit, match="already holds"):
+        random_policy.main(["--out", out, "--tiny"])

@@ -1,5 +1,7 @@
 """Chain evaluation: bookkeeping by hand, then a scripted policy whose outcomes are known."""
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -200,3 +202,30 @@ def test_task_setups_draw_in_one_program():
         assert len(compiles) == 1 and setups[0].shape == setups[2].shape == (n,)
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def test_chain_evaluator_compiles_its_chunk_once_for_committed_params(caplog):
+    """Parameters restored from a checkpoint are committed to a device. The start program reads none
+    (the policy's start needs no parameters) and must not prune them: its outputs would be left
+    uncommitted while the chunk's are committed, and the chunk compiled twice, once for each."""
+    env = make_env("D")
+
+    def policy_fn(prm):
+        def act(key, task_id, phrasing_id, state, carry):
+            action, carry = periodic_press(key, task_id, phrasing_id, state, carry)
+            return action + prm, carry
+
+        return press_init, act
+
+    run = evaluate.make_chain_evaluator(env, policy_fn, max_steps=4)
+    params = jax.device_put(jnp.zeros(()), jax.devices()[0])  # committed, as restored arrays are
+    tasks = jnp.zeros((2, 5), jnp.int32)
+    with caplog.at_level(logging.WARNING), jax.log_compiles(True):
+        run(
+            params,
+            jax.random.PRNGKey(0),
+            jnp.full(2, 3, jnp.int32),
+            jnp.tile(jnp.asarray(INIT), (2, 1)),
+            tasks,
+        )
+    assert sum("Compiling jit(chunk)" in r.getMessage() for r in caplog.records) == 1

@@ -654,7 +654,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
 
     def value_check():
         params, vcfg = value_train.load_value(value_path)
-        table = jnp.asarray(_embedding_table())
+        table = jax.device_put(_embedding_table())
         out = {}
         for label, path in (("ABC-val", data_abc), ("D", data_d)):
             ds = data.Dataset.open(path, allow_actions=False)

@@ -10,6 +10,7 @@ Defaults follow the paper: 32 windows a step (its 4 x 8), learning rate 1e-5, on
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 from pathlib import Path
@@ -80,6 +81,19 @@ def _pad_stack(xs: list[np.ndarray], frames: int) -> np.ndarray:
     return np.stack([np.concatenate([x, np.repeat(x[-1:], frames - len(x), axis=0)]) for x in xs])
 
 
+@functools.partial(jax.jit, static_argnames="mcfg")
+def _score_batch(params, robot_obs, scene_obs, layout, phrasing, valid, *, table, mcfg):
+    """[B, F, ...] frames, phrasing [B], valid [B, F] -> values [B, F] and per-episode metrics."""
+    b, f = valid.shape
+    flat = lambda x: x.reshape((b * f, 1) + x.shape[2:])  # noqa: E731
+    instr = jnp.repeat(table[phrasing], f, axis=0)
+    x = models.PolicyInput(instr, flat(robot_obs), flat(scene_obs), flat(layout))
+    v = models.value_apply(params, x, mcfg).reshape(b, f)
+    correct, count = jax.vmap(value.ordering_accuracy)(v, valid)
+    rho = jax.vmap(value.spearman_time_correlation)(v, valid)
+    return v, correct, count, rho
+
+
 class EpisodeScorer:
     """Values and ordering metrics of whole episodes, `batch` episodes a call, each padded to
     `max_frames`: one compilation serves every episode and split, and the metrics are computed on
@@ -92,20 +106,9 @@ class EpisodeScorer:
 
     def __init__(self, cfg: ValueTrainConfig, table: jax.Array, max_frames: int, batch: int = 8):
         self.max_frames, self.batch = max_frames, batch
-
-        @jax.jit
-        def score(params, robot_obs, scene_obs, layout, phrasing, valid):
-            # [B, F, ...] frames, phrasing [B], valid [B, F] -> values [B, F] and per-episode metrics
-            b, f = valid.shape
-            flat = lambda x: x.reshape((b * f, 1) + x.shape[2:])  # noqa: E731
-            instr = jnp.repeat(table[phrasing], f, axis=0)
-            x = models.PolicyInput(instr, flat(robot_obs), flat(scene_obs), flat(layout))
-            v = models.value_apply(params, x, cfg.model).reshape(b, f)
-            correct, count = jax.vmap(value.ordering_accuracy)(v, valid)
-            rho = jax.vmap(value.spearman_time_correlation)(v, valid)
-            return v, correct, count, rho
-
-        self._score = score
+        # one module-level program for every scorer of a model config (value training's and the
+        # pipeline's check each made one, and each compiled the same shapes anew)
+        self._score = functools.partial(_score_batch, table=table, mcfg=cfg.model)
 
     def score(self, params, eps: list[dict], phrasings: list[int]):
         values, correct, count, rho = [], [], [], []

@@ -289,6 +289,8 @@ def test_finetune_budget_runs_its_ahead_of_time_iteration(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(out.read_text())
     assert result["env_steps"] >= 2 and result["end_to_end_s"] > 0
+    assert list(result["setup_phases"]) == ["env", "params", "iteration", "state"]
+    assert result["setup_phases"]["params"]["backend_compiles"] >= 1  # the init, compiled in the process
 
 
 def test_eval_chains_precompiles_the_evaluator_it_runs(tmp_path):
@@ -310,6 +312,7 @@ def test_eval_chains_precompiles_the_evaluator_it_runs(tmp_path):
     assert result["compile"]["precompiled"] is True
     assert result["results"]["avg_len"] == 0.0
     assert result["steps_run"] == SETTLE_STEPS + 4
+    assert list(result["setup_phases"]) == ["env", "params", "evaluator", "chains"]
 
 
 def test_eager_compile_counts_each_ways_programs(tmp_path):

@@ -118,3 +118,8 @@ def test_batched_scorer_matches_per_episode_metrics(trained):
         rho_ref = float(value.spearman_time_correlation(jnp.asarray(ref), ones))
         np.testing.assert_allclose(r, rho_ref, atol=1e-5)
     np.testing.assert_allclose(scorer(params, eps[1], int(ds.phrasing_ids[idx[1]])), vals[1])
+    # another scorer of the same model and sizes (the pipeline's value check) reuses the program
+    programs = value_train._score_batch._cache_size()
+    again = value_train.EpisodeScorer(cfg, table, int(ds.lengths.max()) + 1, batch=3)
+    np.testing.assert_allclose(again(params, eps[1], int(ds.phrasing_ids[idx[1]])), vals[1])
+    assert value_train._score_batch._cache_size() == programs

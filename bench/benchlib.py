@@ -21,6 +21,7 @@ and waiting processes do not hold memory the running one needs.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import gzip
 import json
@@ -102,16 +103,11 @@ class Phases:
     def __init__(self):
         self.table: dict[str, dict] = {}
 
+    @contextlib.contextmanager
     def __call__(self, name: str):
-        import contextlib
-
-        @contextlib.contextmanager
-        def timed():
-            before, t0 = compile_snapshot(), time.perf_counter()
-            yield
-            self.table[name] = {"s": round(time.perf_counter() - t0, 3), **compile_delta(before)}
-
-        return timed()
+        before, t0 = compile_snapshot(), time.perf_counter()
+        yield
+        self.table[name] = {"s": round(time.perf_counter() - t0, 3), **compile_delta(before)}
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -10,12 +10,10 @@ start-up otherwise).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import benchlib  # noqa: F401  (puts the repo root on sys.path)
 import jax
-import jax.numpy as jnp
 
 from rftf_jax import bc, checkpoint, models
 
@@ -31,12 +29,8 @@ def main(argv=None) -> str:
     t0 = time.perf_counter()
     mcfg = models.ModelConfig.tiny() if args.tiny else models.ModelConfig()
     cfg = bc.BCConfig(model=mcfg, steps=0, seed=args.seed)
-    key = jax.random.PRNGKey(args.seed)
-    params = models.init_policy(key, mcfg)
-    state = checkpoint.TrainState(params, bc.make_optimizer(cfg).init(params), jnp.int32(0), key)
-    config = {"stage": "bc", "data": "random-init (bench/random_policy.py)", **dataclasses.asdict(cfg)}
-    config.pop("steps")
-    checkpoint.save(args.out, 0, state, config)
+    state = bc.initial_state(cfg, jax.random.PRNGKey(args.seed))
+    checkpoint.save(args.out, 0, state, bc.run_config(cfg, "random-init (bench/random_policy.py)"))
     size = "tiny" if args.tiny else "paper"
     print(f"random {size} policy -> {args.out} in {time.perf_counter() - t0:.1f} s")
     return args.out

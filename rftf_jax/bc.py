@@ -201,6 +201,21 @@ def make_train_steps(cfg: BCConfig, tx: optax.GradientTransformation, table: jax
     return steps
 
 
+def initial_state(cfg: BCConfig, key: jax.Array) -> checkpoint.TrainState:
+    """Behaviour cloning's state before its first step: the initialised policy and its optimizer state
+    (also, under `jax.eval_shape`, the shapes a BC checkpoint restores into)."""
+    params = models.init_policy(key, cfg.model)
+    return checkpoint.TrainState(params, make_optimizer(cfg).init(params), jnp.int32(0), key)
+
+
+def run_config(cfg: BCConfig, data_path) -> dict:
+    """The config saved beside BC's checkpoints: all that shapes the run but its length (a resumed
+    run may be asked to go further)."""
+    config = {"stage": "bc", "data": str(data_path), **dataclasses.asdict(cfg)}
+    config.pop("steps")
+    return config
+
+
 def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True, chunk: int = 20) -> dict:
     """Trains (or resumes, from the latest checkpoint in `out_dir`) the base policy.
 
@@ -218,13 +233,11 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True, chunk: in
     table = jax.device_put(instructions.embedding_table())  # no eager program (see evaluate.eval_setups)
     tx = make_optimizer(cfg)
     key = jax.random.PRNGKey(cfg.seed)
-    params = models.init_policy(key, cfg.model)
-    state = checkpoint.TrainState(params=params, opt_state=tx.init(params), step=jnp.int32(0), key=key)
-    run_config = {"stage": "bc", "data": str(data_path), **dataclasses.asdict(cfg)}
-    run_config.pop("steps")  # a resumed run may be asked to go further
+    state = initial_state(cfg, key)
+    config = run_config(cfg, data_path)
     out_dir = Path(out_dir)
     if checkpoint.latest_step(out_dir) is not None:
-        state = checkpoint.restore(out_dir, state, config=run_config)
+        state = checkpoint.restore(out_dir, state, config=config)
         if progress:
             print(f"resuming from step {int(state.step)} in {out_dir}")
     start = int(state.step)
@@ -276,7 +289,7 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True, chunk: in
             )
         if done % cfg.save_every == 0 or done == cfg.steps:
             checkpoint.save(
-                out_dir, done, checkpoint.TrainState(params, opt_state, jnp.int32(done), key), run_config
+                out_dir, done, checkpoint.TrainState(params, opt_state, jnp.int32(done), key), config
             )
             checkpoint.append_log(log, {"step": done, **{k: float(v) for k, v in metrics.items()}})
     if progress:
@@ -313,13 +326,8 @@ def load_policy(directory, step: int | None = None) -> tuple[dict, models.ModelC
     saved = {**_OLD_OPTIMIZER, **saved}
     cfg = BCConfig(**{k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(BCConfig)}
                       and k != "model"}, model=mcfg)  # fmt: skip
-    tx = make_optimizer(cfg)
-
-    def target_state():
-        params = models.init_policy(jax.random.PRNGKey(0), mcfg)
-        return checkpoint.TrainState(params, tx.init(params), jnp.int32(0), jax.random.PRNGKey(0))
-
-    return checkpoint.restore(directory, jax.eval_shape(target_state), step=step).params, mcfg
+    target = jax.eval_shape(lambda: initial_state(cfg, jax.random.PRNGKey(0)))  # shapes only: no init run
+    return checkpoint.restore(directory, target, step=step).params, mcfg
 
 
 def greedy_policy(params: dict, mcfg: models.ModelConfig):

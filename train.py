@@ -55,6 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--data", default=None, help="bc, value: the demonstration dataset directory")
     parser.add_argument("--steps-bc", type=int, default=None, help="bc: optimiser steps (preset's default)")
+    parser.add_argument(
+        "--demos-per-task", type=int, default=None,
+        help="bc: only the first K successful episodes of each task (default: all; the pipeline's bc-kK)",
+    )  # fmt: skip
     parser.add_argument("--init", default=None, help="value, ppo: base policy (BC) checkpoint")
     parser.add_argument("--value", default=None, help="ppo: value-model checkpoint")
     parser.add_argument("--reward", default="dense", choices=("dense", "sparse"), help="ppo: reward")
@@ -217,6 +221,10 @@ def _bc(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     cfg = pipeline.get_preset(args.preset, args.seed).bc
     if args.steps_bc:
         cfg = dataclasses.replace(cfg, steps=args.steps_bc)
+    if args.demos_per_task is not None:
+        if args.demos_per_task < 1:
+            parser.error(f"--demos-per-task must be at least 1, got {args.demos_per_task}")
+        cfg = dataclasses.replace(cfg, demos_per_task=args.demos_per_task)
     out = args.out or f"runs/bc/{args.env}"
     try:
         summary = bc.train_bc(cfg, args.data, out)

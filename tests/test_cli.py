@@ -28,6 +28,8 @@ def test_train_rejects_unknown_stage_and_scene():
     assert out.returncode == 2 and "--lr must be >= 0" in out.stderr
     out = run("train.py", "--stage", "ppo", "--init", "/no/bc", "--value", "/no/value", "--kl-target=-1")
     assert out.returncode == 2 and "--kl-target must be >= 0" in out.stderr
+    out = run("train.py", "--stage", "bc", "--data", "/no/such/dataset", "--demos-per-task", "0")
+    assert out.returncode == 2 and "--demos-per-task must be at least 1" in out.stderr
     out = run("train.py", "--stage", "value", "--data", "/no/such/dataset")
     assert out.returncode == 2 and "/no/such/dataset" in out.stderr
     out = run("train.py", "--stage", "report", "--out", "/no/such/run")
@@ -77,3 +79,24 @@ def test_deterministic_flag_reaches_xla_flags_before_jax_starts(tmp_path):
         out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True)
         assert out.returncode == 0, out.stderr
         assert out.stdout.split() == ["exit", "2", "--xla_gpu_deterministic_ops=true"], (script, out.stdout)
+
+
+def test_bc_stage_trains_on_a_demonstration_budget(tmp_path, capsys):
+    """`train.py --stage bc --demos-per-task K` is the pipeline's bc-kK run: the checkpoint's config
+    says so, and a resume with another budget is refused as another config."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_bc import synthetic
+
+    from rftf_jax import checkpoint
+
+    spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    ds = synthetic(tmp_path / "demos")
+    argv = ["--stage", "bc", "--preset", "tiny", "--data", str(ds), "--out", str(tmp_path / "bc")]
+    argv += ["--steps-bc", "2"]
+    assert train.main([*argv, "--demos-per-task", "1"]) == 0
+    assert checkpoint.load_config(tmp_path / "bc")["demos_per_task"] == 1
+    with pytest.raises(SystemExit):
+        train.main([*argv, "--demos-per-task", "2"])
+    assert "demos_per_task" in capsys.readouterr().err

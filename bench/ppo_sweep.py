@@ -62,6 +62,30 @@ def step_fits(elapsed: float, longest: float, deadline: float | None) -> bool:
     return deadline is None or elapsed + longest <= deadline
 
 
+def built(impl: str | None, batch: int, max_steps: int, mcfg, modes: tuple[str, ...]):
+    """The env and the chain evaluators (one per mode) of a sweep's settings -> (env, {mode: run}),
+    kept for the process: a later `main` call with the same settings (a test, a notebook) reuses
+    their traced and compiled programs, and through the same env `finetune`'s memo of the iteration,
+    where a new env would trace and compile them all again."""
+    from rftf_jax import bc, evaluate
+    from rftf_jax.envs import make_env
+
+    key = (impl, batch, max_steps, mcfg, modes)
+    if key not in _BUILT:
+        env = make_env("ABCD", impl=impl, batch=batch)
+        runs = {
+            m: evaluate.make_chain_evaluator(
+                env, lambda prm, s=m == "sample": bc.policy(prm, mcfg, sample=s), max_steps
+            )
+            for m in modes
+        }
+        _BUILT[key] = env, runs
+    return _BUILT[key]
+
+
+_BUILT: dict = {}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bc", required=True, help="base policy checkpoint")
@@ -94,7 +118,7 @@ def main(argv=None) -> int:
     import jax
 
     from rftf_jax import bc, checkpoint, evaluate, finetune, jaxcache, pipeline, value_train
-    from rftf_jax.envs import PlaytableEnv, layouts, make_env
+    from rftf_jax.envs import PlaytableEnv, layouts
 
     jaxcache.enable()
     try:
@@ -118,26 +142,20 @@ def main(argv=None) -> int:
     setups = evaluate.task_setups(jax.random.PRNGKey(args.seed + 17), args.eval_episodes, [3], split="eval")
     n = int(setups[2].shape[0])
     pad_to = n if args.smoke else max(preset.eval_sequences * len(preset.eval_seeds), n)
-    env = make_env("ABCD", impl=args.impl, batch=max(base_cfg.num_envs, pad_to))
-    modes = ["sample"] + (["greedy"] if args.greedy else [])
-    evaluators = {
-        m: evaluate.make_chain_evaluator(
-            env, lambda prm, s=m == "sample": bc.policy(prm, mcfg, sample=s), max_steps
-        )
-        for m in modes
-    }
-    meta = {
-        "meta": benchlib.meta(),
-        "settings": vars(args) | {"impl": env.impl, "ppo": dataclasses.asdict(base_cfg)},
-    }
     # a sweep continued in the same directory must score the same setups as the rows already there
     settings_file = out / "settings.json"
     if log.exists() and settings_file.exists():
         before = json.loads(settings_file.read_text())["settings"]
         for k in ("env", "seed", "eval_every", "eval_episodes", "greedy", "smoke"):
-            if before.get(k) != meta["settings"][k]:
+            if before.get(k) != vars(args)[k]:
                 p.error(f"{log} was written with --{k.replace('_', '-')} {before.get(k)!r}; "
                         f"continue it with the same or use another --out-dir")  # fmt: skip
+    modes = ("sample", "greedy") if args.greedy else ("sample",)
+    env, evaluators = built(args.impl, max(base_cfg.num_envs, pad_to), max_steps, mcfg, modes)
+    meta = {
+        "meta": benchlib.meta(),
+        "settings": vars(args) | {"impl": env.impl, "ppo": dataclasses.asdict(base_cfg)},
+    }
     settings_file.write_text(json.dumps(meta, indent=1, default=str))
     logged = set()
     if log.exists():

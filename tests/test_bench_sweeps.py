@@ -1,6 +1,7 @@
 """bench/ppo_sweep.py end to end at its smoke sizes (tiny checkpoints, 2 envs x 3 steps): the slowest
-test of the suite (eight sweeps in one process, each building its evaluator), in a file of its own
-so that pytest-xdist's `--dist loadfile` can run it beside test_bench.py's other tests."""
+test of the suite (eight sweeps in one process, sharing one env, evaluator and compiled iteration
+through `ppo_sweep.built`), in a file of its own so that pytest-xdist's `--dist loadfile` can run it
+beside test_bench.py's other tests."""
 
 import json
 import sys
@@ -19,7 +20,7 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     from test_bc import synthetic
     from test_value_train import synthetic_dataset
 
-    from rftf_jax import bc, models, value_train
+    from rftf_jax import bc, finetune, models, value_train
 
     tiny = models.ModelConfig.tiny()
     bc.train_bc(bc.BCConfig(batch=8, steps=2, save_every=2, model=tiny), synthetic(tmp_path / "d"),
@@ -28,6 +29,7 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
     value_train.train_value(vcfg, synthetic_dataset(tmp_path / "v"), tmp_path / "value", progress=False)
     argv = ["--bc", str(tmp_path / "bc"), "--value", str(tmp_path / "value"), "--smoke", "--episodes", "4",
             "--eval-every", "2", "--eval-episodes", "1", "--out-dir", str(tmp_path / "s")]  # fmt: skip
+    built_before = set(ppo_sweep._BUILT)
     assert ppo_sweep.main([*argv, "--runs", "dense:1e-3", "sparse:1e-3"]) == 0
     rows = [json.loads(x) for x in (tmp_path / "s" / "sweep.jsonl").read_text().splitlines()]
     assert [(r["run"], r["episodes"]) for r in rows] == [
@@ -88,3 +90,8 @@ def test_ppo_sweep_scores_base_and_each_run_on_the_same_setups(tmp_path):
         (tmp_path / "s" / "dense-lr0.001-klc0-seed1.metrics.jsonl").read_text().splitlines()[0]
     )
     assert seed1_log["mean_value"] != seed0["mean_value"]  # other rollouts: another key
+    # the eight calls built one env and its evaluator, so the runs shared two compiled iterations: the
+    # default one and the k2 run's with its per-task norm
+    (new_key,) = set(ppo_sweep._BUILT) - built_before
+    env = ppo_sweep._BUILT[new_key][0]
+    assert sum(k[0] == id(env) for k in finetune._JITTED) == 2

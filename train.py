@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--preset",
         default="paper",
-        choices=("paper", "paper-tuned", "paper-token", "paper-rel", "paper-handles", "tiny"),
+        choices=("paper", "paper-tuned", "paper-k20", "paper-token", "paper-rel", "paper-handles", "tiny"),
         help="model and training sizes (rftf_jax/pipeline.py, PRESETS)",
     )
     parser.add_argument(

@@ -213,10 +213,22 @@ def _paper_tuned() -> Preset:
     return dataclasses.replace(p, ppo=ppo, ppo_episodes=5000, bc_budgets=())
 
 
+def _paper_k20() -> Preset:
+    # `paper-tuned` with a base policy trained on only the first 20 successful demonstrations of each
+    # task (`BCConfig.demos_per_task`), the budget that did best in D (H100, session 43, the same 540
+    # setups, greedy): 38.6% single-task success over three BC seeds (40.9 / 36.9 / 38.0) against 28.3%
+    # for all the data, 37.0% for 10 a task, 30.6% for 40, 30.9% for 5; 42.8% in ABC (seed 0). Not yet
+    # run end to end: its value model starts from this base, so its value and fine-tuning steps are
+    # its own (the demos are paper's). No BC budget runs (session 43 measured the curve).
+    p = _paper_tuned()
+    return dataclasses.replace(p, bc=dataclasses.replace(p.bc, demos_per_task=20))
+
+
 PRESETS: dict[str, Callable[[], Preset]] = {
     "tiny": _tiny,
     "paper": _paper,
     "paper-tuned": _paper_tuned,
+    "paper-k20": _paper_k20,
     "paper-token": _paper_token,
     "paper-rel": _paper_rel,
     "paper-handles": _paper_handles,

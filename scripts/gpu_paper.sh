@@ -5,6 +5,7 @@
 #   RES=runs/p WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # all of it in two calls (session 38, H200)
 #   PRESET=paper-rel RES=runs/paper-rel bash scripts/gpu_paper.sh   # another preset, another directory
 #   PRESET=paper-tuned RES=runs/paper-tuned FROM=runs/paper bash scripts/gpu_paper.sh   # paper's base
+#   PRESET=paper-k20 RES=runs/paper-k20 WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # its own base
 # RES under an ignored directory (runs/) survives between calls on a warm machine; a tracked one
 # (results/paper) is overwritten there by this checkout's copy at every call, so resuming it needs
 # carry/ (scripts/paper_carry.sh).

@@ -180,6 +180,11 @@ def test_presets():
     assert dataclasses.replace(tuned, **same) == paper
     budget_steps = {"bc-k5", "bc-k20", "tasks-bc-k5-D", "tasks-bc-k20-D"}
     assert set(pipeline.step_names(tuned)) == set(pipeline.step_names(paper)) - budget_steps
+    # paper-k20: paper-tuned with BC on 20 demonstrations a task, so the same demos but its own BC stamp
+    k20 = pipeline.get_preset("paper-k20", seed=2)
+    assert k20.bc == dataclasses.replace(paper.bc, demos_per_task=20, seed=2)
+    assert dataclasses.replace(k20, bc=tuned.bc, value=tuned.value) == tuned
+    assert pipeline.step_names(k20) == pipeline.step_names(tuned)
 
 
 def test_train_py_offers_every_preset():

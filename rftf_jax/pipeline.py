@@ -866,6 +866,7 @@ def report(out: str | os.PathLike, progress: bool = True) -> dict:
         raise FileNotFoundError(f"no run under {root} (it needs preset.json and stages/*.json)")
     saved = json.loads((root / "preset.json").read_text())
     preset = types.SimpleNamespace(
+        bc=types.SimpleNamespace(demos_per_task=saved["bc"].get("demos_per_task")),
         bc_budgets=tuple(saved["bc_budgets"]),
         task_episodes=saved["task_episodes"],
         eval_sequences=saved["eval_sequences"],
@@ -960,6 +961,8 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
             for k, v in demos_res.items()
         },
         "bc": {k: r.results[k]["metrics"] for k in r.results if k == "bc" or k.startswith("bc-k")},
+        # the base's demonstration budget (None: every demonstration), for the tables' labels
+        "base_demos_per_task": preset.bc.demos_per_task,
         "value": {"epochs": value_rows, "check": r.results.get("value-check")},
         "finetune": {n: r.results[n] for n in ppo_paths if n in r.results} | {"curves": curves},
         "eval": {
@@ -1046,6 +1049,8 @@ def render_markdown(s: dict) -> str:
     """The summary as the paper's three tables plus the value model, fine-tuning and timing."""
     ev = s["eval"]["policies"]
     head = "| | L1 | L2 | L3 | L4 | L5 | Avg. Len. |\n|---|---|---|---|---|---|---|"
+    budget = s.get("base_demos_per_task")
+    base_data = "ABC" if budget is None else f"ABC, {budget} demonstrations a task"
     n, seeds = s["eval"]["sequences"], len(s["eval"]["seeds"])
     lines = [
         f"# RFTF protocol, preset `{s['preset']}`",
@@ -1075,7 +1080,7 @@ def render_markdown(s: dict) -> str:
         "## Table 1: generalisation (fine-tuned in A, B, C; evaluated in D)",
         "",
         head,
-        _row("base policy (BC on ABC)", ev.get("base")),
+        _row(f"base policy (BC on {base_data})", ev.get("base")),
         _row("RFTF (ABC)", ev.get("ppo-ABC-dense")),
         "",
         "## Table 2: adaptation (evaluated in D)",
@@ -1165,6 +1170,8 @@ def render_markdown(s: dict) -> str:
             "| policy | scenes | phrasings | success |",
             "|---|---|---|---|",
         ]
+        if budget is not None:  # the step names say "all" for the base whatever its budget
+            lines[-2:-2] = [f"bc-all is the base policy, trained on {budget} demonstrations a task.", ""]
         for k, v in s["single_task"].items():
             lines.append(f"| {k} | {v['scenes']} | {v['phrasings']} | {v['mean_task_success']:.3f} |")
     lines += ["", "## Demonstrations", ""]

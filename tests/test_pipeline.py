@@ -233,6 +233,13 @@ def test_summary_markdown_has_the_papers_tables():
     assert "some step running" not in md
     md = pipeline.render_markdown(summary | {"wall_s_busy": 0.8, "wall_s_span": 0.9})
     assert "some step running for 1 s of the 1 s" in md
+    # a base trained on a budget (paper-k20) says so where the step names say "all"
+    assert "base policy (BC on ABC)" in md and "demonstrations a task" not in md
+    tasks = {"bc-all-D": {"scenes": "D", "phrasings": "eval", "mean_task_success": 0.4}}
+    md = pipeline.render_markdown(summary | {"base_demos_per_task": 20, "single_task": tasks})
+    assert "base policy (BC on ABC, 20 demonstrations a task)" in md
+    assert "bc-all is the base policy, trained on 20 demonstrations a task." in md
+    assert md.index("trained on 20") < md.index("| bc-all-D | D | eval | 0.400 |")
 
 
 def micro_preset() -> pipeline.Preset:

@@ -1,6 +1,7 @@
 """Figures of a protocol run as PNG (matplotlib, the `plot` extra): the value model's training (the
-paper's Figure 3), value curves over an episode's time (Figure 4), the fine-tuning curves, and a
-fine-tuning sweep's held-out success (`sweep_curves`).
+paper's Figure 3), value curves over an episode's time (Figure 4), the fine-tuning curves, a
+fine-tuning sweep's held-out success (`sweep_curves`) and the base policy's single-task success against
+its demonstration budget (`budget_curve`).
 
     from rftf_jax import plots
     plots.plot_run("results/tiny")      # -> the paths written under results/tiny/figures/
@@ -169,6 +170,65 @@ def sweep_curves(rows: list[dict], path) -> Path:
         ax.set(xlabel="fine-tuning episodes", ylabel="single-task success (held-out setups)",
                title=f"fine-tuning sweep, {mode} actions")  # fmt: skip
     axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def budget_means(points: list[dict]) -> dict[str, list[dict]]:
+    """Per scenes, per demonstration budget (ascending, None = every demonstration last): the mean and
+    sample standard deviation (0 for one) of `success` over the points (BC seeds) of that budget.
+    points: [{"scenes": str, "budget": int | None, "success": float, ...}]."""
+    groups: dict[str, dict] = {}
+    for pt in points:
+        groups.setdefault(pt["scenes"], {}).setdefault(pt["budget"], []).append(float(pt["success"]))
+    order = lambda k: float("inf") if k is None else k  # noqa: E731
+    return {
+        scenes: [
+            {
+                "budget": k,
+                "mean": float(np.mean(v)),
+                "std": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0,
+                "n": len(v),
+            }
+            for k, v in sorted(by.items(), key=lambda kv: order(kv[0]))
+        ]
+        for scenes, by in groups.items()
+    }
+
+
+def budget_curve(
+    points: list[dict], path, band: tuple[float, float] | None = (0.40, 0.85), title: str = ""
+) -> Path:
+    """Single-task success against BC's demonstrations per task (the base-policy issue's curve): a dot per
+    point (a BC seed), a line through each budget's mean, a colour per scenes entry (`budget_means`'s
+    points); the budgets on a log-2 axis with every demonstration ("all") one doubling past the
+    largest, and `band` (the issue's 40-85% for D) shaded."""
+    plt = _plt()
+    means = budget_means(points)
+    ks = sorted({pt["budget"] for pt in points if pt["budget"] is not None})
+    x_all = 2 * ks[-1] if ks else 1
+
+    def xpos(k):
+        return x_all if k is None else k
+
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    if band:
+        ax.axhspan(*band, color="0.9", zorder=0, label=f"{band[0]:.0%}-{band[1]:.0%}")
+    for i, (scenes, rows) in enumerate(means.items()):
+        colour = f"C{i}"
+        pts = [pt for pt in points if pt["scenes"] == scenes]
+        ax.plot([xpos(pt["budget"]) for pt in pts], [pt["success"] for pt in pts], "o", ms=4, alpha=0.5,
+                color=colour)  # fmt: skip
+        ax.plot([xpos(r["budget"]) for r in rows], [r["mean"] for r in rows], "-", marker="s", ms=5,
+                color=colour, label=f"{scenes} (mean over seeds)")  # fmt: skip
+    ticks = ks + ([x_all] if any(pt["budget"] is None for pt in points) else [])
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(ticks, [str(k) for k in ks] + (["all"] if len(ticks) > len(ks) else []))
+    ax.minorticks_off()
+    ax.set(xlabel="demonstrations per task", ylabel="single-task success", title=title or "base policy (BC)")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

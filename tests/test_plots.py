@@ -74,3 +74,54 @@ def test_a_sweep_points_error_is_the_paired_standard_error():
     assert plots._paired_se(row, base, "sample") == pytest.approx(0.5 / 2)  # std 0.5, sqrt(4)
     assert plots._paired_se(row, base, "greedy") == 0.0  # a mode not scored
     assert plots._paired_se({"eval": {"sample": {"mean_task_success": 0.5}}}, base, "sample") == 0.0
+
+
+def test_budget_means_and_curve(tmp_path):
+    pts = [
+        {"scenes": "D", "budget": None, "success": 0.2},
+        {"scenes": "D", "budget": 20, "success": 0.4},
+        {"scenes": "D", "budget": 5, "success": 0.3},
+        {"scenes": "D", "budget": 20, "success": 0.5},
+        {"scenes": "ABC", "budget": 20, "success": 0.6},
+    ]
+    means = plots.budget_means(pts)
+    assert [(r["budget"], r["n"]) for r in means["D"]] == [(5, 1), (20, 2), (None, 1)]  # "all" last
+    assert means["D"][1]["mean"] == pytest.approx(0.45)
+    assert means["D"][1]["std"] == pytest.approx(np.std([0.4, 0.5], ddof=1)) and means["D"][0]["std"] == 0.0
+    assert means["ABC"] == [{"budget": 20, "mean": 0.6, "std": 0.0, "n": 1}]
+    out = plots.budget_curve(pts, tmp_path / "curve.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_budget_curve_reads_task_eval_files_of_the_same_setups(tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    import budget_curve
+
+    def task_eval(name, success, **settings):
+        s = {"env": "D", "episodes": 2, "split": "eval", "seed": 0, "max_steps": 360, "sample": False,
+             "tasks": None, "checkpoint": name} | settings  # fmt: skip
+        f = tmp_path / f"{name}.json"
+        f.write_text(json.dumps({"benchmark": "task_eval", "settings": s, "mean_task_success": success,
+                                 "episodes": 54}))  # fmt: skip
+        return f
+
+    a, b, c = task_eval("k5", 0.3), task_eval("k20", 0.4), task_eval("all", 0.2)
+    argv = ["--points", f"D:5:{a}", f"D:20:{b}", f"D:all:{c}", "--out", str(tmp_path / "c.png"),
+            "--json", str(tmp_path / "c.json")]  # fmt: skip
+    assert budget_curve.main(argv) == 0
+    saved = json.loads((tmp_path / "c.json").read_text())
+    assert [(r["budget"], r["mean"]) for r in saved["means"]["D"]] == [(5, 0.3), (20, 0.4), (None, 0.2)]
+    assert (tmp_path / "c.png").exists()
+    # other setups in one curve, scenes other than the label, a bad point: refused before any figure
+    for bad in (
+        [f"D:5:{a}", f"D:20:{task_eval('s1', 0.5, seed=1)}"],
+        [f"ABC:5:{a}"],
+        [f"D:0:{a}"],
+        [f"D:{a}"],
+    ):
+        with pytest.raises(SystemExit):
+            budget_curve.main(["--points", *bad, "--out", str(tmp_path / "bad.png")])
+    assert not (tmp_path / "bad.png").exists()

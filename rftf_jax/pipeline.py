@@ -1163,15 +1163,10 @@ def render_markdown(s: dict) -> str:
                 f"{curve[-1]['success_rate']:.3f} | {curve[-1]['kl']:.4f} |"
             )
     if s["single_task"]:
-        lines += [
-            "",
-            "## Single-task success (mean over tasks)",
-            "",
-            "| policy | scenes | phrasings | success |",
-            "|---|---|---|---|",
-        ]
+        lines += ["", "## Single-task success (mean over tasks)", ""]
         if budget is not None:  # the step names say "all" for the base whatever its budget
-            lines[-2:-2] = [f"bc-all is the base policy, trained on {budget} demonstrations a task.", ""]
+            lines += [f"bc-all is the base policy, trained on {budget} demonstrations a task.", ""]
+        lines += ["| policy | scenes | phrasings | success |", "|---|---|---|---|"]
         for k, v in s["single_task"].items():
             lines.append(f"| {k} | {v['scenes']} | {v['phrasings']} | {v['mean_task_success']:.3f} |")
     lines += ["", "## Demonstrations", ""]

@@ -208,6 +208,7 @@ def budget_curve(
     plt = _plt()
     means = budget_means(points)
     ks = sorted({pt["budget"] for pt in points if pt["budget"] is not None})
+    has_all = any(pt["budget"] is None for pt in points)
     x_all = 2 * ks[-1] if ks else 1
 
     def xpos(k):
@@ -223,9 +224,8 @@ def budget_curve(
                 color=colour)  # fmt: skip
         ax.plot([xpos(r["budget"]) for r in rows], [r["mean"] for r in rows], "-", marker="s", ms=5,
                 color=colour, label=f"{scenes} (mean over seeds)")  # fmt: skip
-    ticks = ks + ([x_all] if any(pt["budget"] is None for pt in points) else [])
     ax.set_xscale("log", base=2)
-    ax.set_xticks(ticks, [str(k) for k in ks] + (["all"] if len(ticks) > len(ks) else []))
+    ax.set_xticks(ks + [x_all] * has_all, [str(k) for k in ks] + ["all"] * has_all)
     ax.minorticks_off()
     ax.set(xlabel="demonstrations per task", ylabel="single-task success", title=title or "base policy (BC)")
     ax.legend(fontsize=7)

@@ -942,7 +942,10 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
     curves = {}
     for n, path in ppo_paths.items():
         rows = checkpoint.read_log(checkpoint.run_log(path))
-        curves[n] = [{k: row[k] for k in ("episodes", "success_rate", "kl", "mean_reward")} for row in rows]
+        # iteration_s: a resumed run's stamp times only its last process, its iterations' sum all of
+        # them (trim_log keeps one row per iteration); logs before it have none
+        keys = ("episodes", "success_rate", "kl", "mean_reward", "iteration_s")
+        curves[n] = [{k: row[k] for k in keys if k in row} for row in rows]
     value_rows = checkpoint.read_log(checkpoint.run_log(root / "value"))
     demos_res = {k: r.results[k] for k in ("demos-ABC", "demos-D") if k in r.results}
     return {
@@ -1151,16 +1154,23 @@ def render_markdown(s: dict) -> str:
         "its seed: iterations differ by their setups as much as by the policy (an unchanged policy rises",
         "as much, docs/results.md, session 29); the single-task and chain evaluations compare policies.",
         "",
-        "| run | episodes | wall (s) | success at first / last iteration | last KL |",
-        "|---|---|---|---|---|",
+        "The step's wall-clock is its last process's (a run resumed in a later call counts only that",
+        "part); the iterations' time adds every iteration's logged seconds, the first one's compile",
+        "included, and episodes/s divides the episodes by it.",
+        "",
+        "| run | episodes | step wall (s) | iterations' time (s) | episodes/s | success at first / last"
+        " iteration | last KL |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in (f"ppo-{a}-{b}" for a, b in PPO_RUNS):
         curve = s["finetune"]["curves"].get(name) or []
         res = s["finetune"].get(name)
         if curve and res:
+            its = sum(row["iteration_s"] for row in curve) if all("iteration_s" in r for r in curve) else None
+            timed = f"{its:.1f} | {res['episodes'] / its:.1f}" if its else "- | -"
             lines.append(
-                f"| {name} | {res['episodes']} | {res['wall_s']} | {curve[0]['success_rate']:.3f} / "
-                f"{curve[-1]['success_rate']:.3f} | {curve[-1]['kl']:.4f} |"
+                f"| {name} | {res['episodes']} | {res['wall_s']} | {timed} | "
+                f"{curve[0]['success_rate']:.3f} / {curve[-1]['success_rate']:.3f} | {curve[-1]['kl']:.4f} |"
             )
     if s["single_task"]:
         lines += ["", "## Single-task success (mean over tasks)", ""]

@@ -240,6 +240,16 @@ def test_summary_markdown_has_the_papers_tables():
     assert "base policy (BC on ABC, 20 demonstrations a task)" in md
     assert "bc-all is the base policy, trained on 20 demonstrations a task." in md
     assert md.index("trained on 20") < md.index("| bc-all-D | D | eval | 0.400 |")
+    # a run resumed in a later call: its stamp times the last part, its iterations' log every part
+    row = {"episodes": 5, "success_rate": 0.5, "kl": 0.01, "mean_reward": 0.0}
+    # ppo-D-sparse: a log from before iteration_s was written
+    curves = {"ppo-D-dense": [row | {"iteration_s": 3.0}, row | {"iteration_s": 1.0}],
+              "ppo-D-sparse": [row, row]}  # fmt: skip
+    finetune = {"curves": curves, "ppo-D-dense": {"episodes": 10, "wall_s": 1.5},
+                "ppo-D-sparse": {"episodes": 10, "wall_s": 2.0}}  # fmt: skip
+    md = pipeline.render_markdown(summary | {"finetune": finetune})
+    assert "| ppo-D-dense | 10 | 1.5 | 4.0 | 2.5 | 0.500 / 0.500 | 0.0100 |" in md
+    assert "| ppo-D-sparse | 10 | 2.0 | - | - | 0.500 / 0.500 | 0.0100 |" in md
 
 
 def micro_preset() -> pipeline.Preset:
@@ -290,6 +300,7 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     assert set(s["single_task"]) >= {"bc-all-D", "bc-all-ABC", "bc-k1-D", "ppo-D-dense-D"}
     assert s["single_task"]["bc-all-D"]["episodes"] == pipeline._num_startable()
     assert s["finetune"]["curves"]["ppo-D-sparse"][0]["episodes"] == 2
+    assert s["finetune"]["curves"]["ppo-D-sparse"][0]["iteration_s"] > 0
     # the paired differences: every comparison, on the same 2 x 2 chains and the same episodes
     ev, tasks = s["eval"]["policies"], s["single_task"]
     assert set(s["paired"]["avg_len"]) == {f"{a} - {b}" for a, b in pipeline.comparisons()}

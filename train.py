@@ -98,6 +98,10 @@ def main(argv: list[str] | None = None) -> int:
         "--until", default=None, help="all: stop after this step (see results/<preset>/stages)"
     )
     parser.add_argument(
+        "--finetune-seed", type=int, default=None,
+        help="all: the fine-tuning runs' seed (default: --seed); another repeats fine-tuning from one base",
+    )  # fmt: skip
+    parser.add_argument(
         "--workers",
         type=int,
         default=None,
@@ -173,10 +177,16 @@ def _all(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
         cpu = jax.default_backend() == "cpu" and args.mesh is None
         workers = min(2, os.cpu_count() or 1) if cpu else 1
+    preset = None  # the named one
+    if args.finetune_seed is not None:
+        import dataclasses
+
+        named = pipeline.get_preset(args.preset, args.seed)
+        preset = dataclasses.replace(named, finetune_seed=args.finetune_seed)
     try:
         pipeline.run(
             args.preset, out=args.out, seed=args.seed, impl=args.impl, until=args.until, mesh=args.mesh,
-            workers=workers,
+            workers=workers, preset=preset,
         )  # fmt: skip
     except (pipeline.StageConfigError, pipeline.WorkerError, ValueError) as err:
         parser.error(str(err))

@@ -63,6 +63,9 @@ class Preset:
       ppo: fine-tuning; ppo_episodes: episodes per fine-tuning run (the paper: about 1000).
       eval_sequences, eval_seeds, eval_max_steps: CALVIN chain evaluation in D.
       task_episodes: single-task evaluation, episodes per task (0 skips it), eval_max_steps each.
+      finetune_seed: the fine-tuning runs' seed (None: the run's `seed`, which every stage takes).
+        Another value repeats fine-tuning from the same base: only the ppo steps' configs change, so
+        a copy of a run's base steps (`scripts/gpu_paper.sh` FROM=) skips them.
     """
 
     demo_episodes: int
@@ -82,6 +85,7 @@ class Preset:
     eval_max_steps: int
     task_episodes: int
     demo_exec_noise: float = 0.0
+    finetune_seed: int | None = None
 
 
 # CPU checks in scene A (docs/results.md): on 3 handle/button tasks, demonstrations with noise on the
@@ -217,9 +221,10 @@ def _paper_k20() -> Preset:
     # `paper-tuned` with a base policy trained on only the first 20 successful demonstrations of each
     # task (`BCConfig.demos_per_task`), the budget that did best in D (H100, session 43, the same 540
     # setups, greedy): 38.6% single-task success over three BC seeds (40.9 / 36.9 / 38.0) against 28.3%
-    # for all the data, 37.0% for 10 a task, 30.6% for 40, 30.9% for 5; 42.8% in ABC (seed 0). Not yet
-    # run end to end: its value model starts from this base, so its value and fine-tuning steps are
-    # its own (the demos are paper's). No BC budget runs (session 43 measured the curve).
+    # for all the data, 37.0% for 10 a task, 30.6% for 40, 30.9% for 5; 42.8% in ABC (seed 0). Its
+    # value model starts from this base, so its value and fine-tuning steps are its own (the demos are
+    # paper's). No BC budget runs (session 43 measured the curve). End to end on an H100 (session 45,
+    # results/paper-k20/): its rebuilt base 33.0% in D; dense ahead of sparse and D of ABC, one seed.
     p = _paper_tuned()
     return dataclasses.replace(p, bc=dataclasses.replace(p.bc, demos_per_task=20))
 
@@ -780,16 +785,18 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
         path = root / "ppo" / f"{scenes}-{reward}"
         cfg = dataclasses.replace(preset.ppo, dense=reward == "dense")
         iterations = max(1, -(-preset.ppo_episodes // cfg.num_envs))
+        ft_seed = seed if preset.finetune_seed is None else preset.finetune_seed
 
-        def ppo_fn(cfg=cfg, path=path, scenes=scenes, iterations=iterations):
+        def ppo_fn(cfg=cfg, path=path, scenes=scenes, iterations=iterations, ft_seed=ft_seed):
             policy, _ = bc.load_policy(bc_path)
             value, _ = value_train.load_value(value_path)
             ids = [PlaytableEnv.scene_id(s) for s in scenes]
             path.parent.mkdir(parents=True, exist_ok=True)
             t0 = time.perf_counter()
             rows = finetune.train_ppo(
-                env, cfg, mcfg, ids, policy, value, path, iterations, seed=seed, progress=progress, mesh=mesh
-            )
+                env, cfg, mcfg, ids, policy, value, path, iterations,
+                seed=ft_seed, progress=progress, mesh=mesh,
+            )  # fmt: skip
             wall = time.perf_counter() - t0
             return {
                 "iterations": iterations,
@@ -800,7 +807,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
 
         r.step(
             name,
-            {"cfg": cfg, "iterations": iterations, "scenes": scenes, "seed": seed},
+            {"cfg": cfg, "iterations": iterations, "scenes": scenes, "seed": ft_seed},
             ppo_fn,
             deps=("bc", "value"),
         )
@@ -867,6 +874,7 @@ def report(out: str | os.PathLike, progress: bool = True) -> dict:
     saved = json.loads((root / "preset.json").read_text())
     preset = types.SimpleNamespace(
         bc=types.SimpleNamespace(demos_per_task=saved["bc"].get("demos_per_task")),
+        finetune_seed=saved.get("finetune_seed"),
         bc_budgets=tuple(saved["bc_budgets"]),
         task_episodes=saved["task_episodes"],
         eval_sequences=saved["eval_sequences"],
@@ -966,6 +974,8 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
         "bc": {k: r.results[k]["metrics"] for k in r.results if k == "bc" or k.startswith("bc-k")},
         # the base's demonstration budget (None: every demonstration), for the tables' labels
         "base_demos_per_task": preset.bc.demos_per_task,
+        # None: fine-tuning took the run's seed, as every stage does
+        "finetune_seed": preset.finetune_seed,
         "value": {"epochs": value_rows, "check": r.results.get("value-check")},
         "finetune": {n: r.results[n] for n in ppo_paths if n in r.results} | {"curves": curves},
         "eval": {
@@ -1078,7 +1088,9 @@ def render_markdown(s: dict) -> str:
         ]
     lines += [
         f"Evaluation: {n} CALVIN chains in scene {s['eval']['scene']}, {s['eval']['max_steps']} steps per "
-        f"subtask, evaluation phrasings; mean ± std over {seeds} evaluation seeds (one training run each).",
+        f"subtask, evaluation phrasings; mean ± std over {seeds} evaluation seeds (one training run each"
+        + (f"; fine-tuning seed {s['finetune_seed']}" if s.get("finetune_seed") is not None else "")
+        + ").",
         "",
         "## Table 1: generalisation (fine-tuned in A, B, C; evaluated in D)",
         "",

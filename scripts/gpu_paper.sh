@@ -6,6 +6,8 @@
 #   PRESET=paper-rel RES=runs/paper-rel bash scripts/gpu_paper.sh   # another preset, another directory
 #   PRESET=paper-tuned RES=runs/paper-tuned FROM=runs/paper bash scripts/gpu_paper.sh   # paper's base
 #   PRESET=paper-k20 RES=runs/paper-k20 WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # its own base
+#   PRESET=paper-k20 FT_SEED=1 RES=runs/k20-ft1 FROM=runs/paper-k20 WORKERS=2 bash scripts/gpu_paper.sh
+#     # fine-tuning seed 1 from session 45's base (carry/ckpt_{bc,value}.tar, carry/stamps.tar)
 # RES under an ignored directory (runs/) survives between calls on a warm machine; a tracked one
 # (results/paper) is overwritten there by this checkout's copy at every call, so resuming it needs
 # carry/ (scripts/paper_carry.sh).
@@ -59,13 +61,15 @@ fi
 # of the device's memory per process otherwise). The second worker's log is $RES/worker1.log, copied
 # to $OUT. Session 38 (H200): all 24 steps of `paper` in two calls (556 s + 501 s, BUDGET 555) against
 # session 29's three calls with one worker on an H100 (1,584 s).
+# FT_SEED=N: train.py --finetune-seed N, the fine-tuning runs' seed; with FROM= (a run of the same
+# preset) only fine-tuning and what follows it run again.
 # DETERMINISTIC=1: train.py --deterministic (XLA's deterministic GPU ops: bit-for-bit repeatable
 # physics, 20-23% less throughput on an H200, session 39), so that two rebuilds can agree.
 WORKERS=${WORKERS:-1}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 t0=$(date +%s)
 timeout "${BUDGET:-520}" python train.py --stage all --preset "$PRESET" --out "$RES" --workers "$WORKERS" \
-  ${UNTIL:+--until "$UNTIL"} ${DETERMINISTIC:+--deterministic} 2>&1 | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
+  ${UNTIL:+--until "$UNTIL"} ${DETERMINISTIC:+--deterministic} ${FT_SEED:+--finetune-seed "$FT_SEED"} 2>&1 | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
 code=${PIPESTATUS[0]}
 # a worker started by the process `timeout` stopped would run on into the next call
 pkill -f "rftf_jax.pipeline" && sleep 2

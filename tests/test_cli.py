@@ -1,5 +1,6 @@
 """The command lines fail with clear messages on bad input (no simulation is run)."""
 
+import dataclasses
 import importlib.util
 import os
 import subprocess
@@ -57,6 +58,20 @@ def test_two_workers_turn_off_jaxs_preallocation_for_themselves(monkeypatch, tmp
     with pytest.raises(SystemExit):
         train.main([*argv, "--workers", "2"])
     assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+
+
+def test_finetune_seed_changes_only_the_presets_finetune_seed(monkeypatch, tmp_path):
+    from rftf_jax import pipeline
+
+    spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    seen = []
+    monkeypatch.setattr(pipeline, "run", lambda *a, **kw: seen.append(kw["preset"]))
+    argv = ["--stage", "all", "--preset", "tiny", "--seed", "2", "--out", str(tmp_path), "--workers", "1"]
+    assert train.main(argv) == 0 and train.main([*argv, "--finetune-seed", "3"]) == 0
+    assert seen[0] is None  # the named preset, which pipeline.run builds with --seed
+    assert seen[1] == dataclasses.replace(pipeline.get_preset("tiny", 2), finetune_seed=3)
 
 
 def test_deterministic_flag_reaches_xla_flags_before_jax_starts(tmp_path):

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 import threading
 from pathlib import Path
 
@@ -346,6 +347,24 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     (out / "value.metrics.jsonl").unlink()  # a run started from another's value model (FROM=)
     assert not pipeline.report(out, progress=False)["value"]["epochs"]
     assert "No per-epoch log" in (out / "summary.md").read_text()
+    # another fine-tuning seed from the same base (what scripts/gpu_paper.sh FROM= copies): the base's
+    # stamps hold, fine-tuning runs again with that seed
+    again = tmp_path / "seed1"
+    (again / "stages").mkdir(parents=True)
+    for d in ("demos", "bc", "value"):
+        shutil.copytree(out / d, again / d)
+    base_steps = [n for n in names if not n.startswith(("ppo-", "eval-ppo-", "tasks-ppo-"))]
+    for n in base_steps:
+        shutil.copy(out / "stages" / f"{n}.json", again / "stages")
+    seeded = dataclasses.replace(micro_preset(), finetune_seed=1)
+    stopped = pipeline.run("micro", out=again, preset=seeded, progress=False, until="ppo-ABC-dense")
+    assert stopped["stopped_after"] == "ppo-ABC-dense"
+    for n in base_steps:  # not run again
+        assert (again / "stages" / f"{n}.json").read_text() == (out / "stages" / f"{n}.json").read_text()
+    new, old = (json.loads((d / "stages" / "ppo-ABC-dense.json").read_text()) for d in (again, out))
+    assert new["config"]["seed"] == 1 and old["config"]["seed"] == 0 and new["hash"] != old["hash"]
+    assert new["result"]["last"]["loss"] != old["result"]["last"]["loss"]  # other rollouts
+    assert json.loads((again / "preset.json").read_text())["finetune_seed"] == 1
     with pytest.raises(FileNotFoundError, match="no run under"):
         pipeline.report(tmp_path / "nothing", progress=False)
 

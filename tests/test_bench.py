@@ -575,6 +575,64 @@ def test_sweep_seeds_pairs_runs_within_each_training_seed(tmp_path, capsys):
     assert "two rows of 'dense', seed 0" in capsys.readouterr().err
 
 
+def test_protocol_seeds_pools_the_paired_differences_over_finetuning_seeds(tmp_path, capsys):
+    import protocol_seeds
+
+    def run(name, finetune_seed, chains, tasks, base_hash="b"):
+        """A finished run: chains and tasks map each policy to its per-item lists (1 evaluation seed)."""
+        root = tmp_path / name
+        (root / "stages").mkdir(parents=True)
+        preset = {"seed": 0, "finetune_seed": finetune_seed, "eval_seeds": [0]}
+        (root / "preset.json").write_text(json.dumps(preset))
+
+        def stamp(step, result, h):
+            (root / "stages" / f"{step}.json").write_text(json.dumps({"hash": h, "result": result}))
+
+        for step in ("bc", "value"):
+            stamp(step, {}, base_hash)
+        for policy, lengths in chains.items():
+            stamp(f"eval-{policy}", {"chain_lengths": lengths}, "e" if policy == "base" else name)
+        for policy, success in tasks.items():
+            key = "bc-all-D" if policy == "base" else f"{policy}-D"
+            stamp(f"tasks-{key}", {"success": success}, "t" if policy == "base" else name)
+        return str(root)
+
+    policies = ["base", "ppo-ABC-dense", "ppo-ABC-sparse", "ppo-D-dense", "ppo-D-sparse"]
+    base = [1, 0, 2]
+    # seed 0 (finetune_seed None: the run's seed): D dense - sparse per chain [1, 1, 0], mean 2/3
+    c0 = dict(zip(policies, [base, [1, 1, 2], [1, 0, 2], [2, 1, 2], [1, 0, 2]], strict=True))
+    # seed 1: D dense - sparse per chain [0, -1, 0], mean -1/3
+    c1 = dict(zip(policies, [base, [1, 0, 2], [1, 0, 2], [1, 0, 2], [1, 1, 2]], strict=True))
+    t = {p: [0, 1] for p in policies}
+    runs = [run("s0", None, c0, t), run("s1", 1, c1, t)]
+    out = tmp_path / "pooled.json"
+    assert protocol_seeds.main([*runs, "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert [r["finetune_seed"] for r in res["runs"]] == [0, 1]
+    d = res["avg_len"]["ppo-D-dense - ppo-D-sparse"]
+    assert d["per_seed"]["0"]["mean"] == pytest.approx(2 / 3)
+    assert d["per_seed"]["1"]["mean"] == pytest.approx(-1 / 3)
+    # over the seeds: mean 1/6, std (ddof 1) of a spread of 1 is 1 / sqrt(2), se that / sqrt(2)
+    assert d["mean"] == pytest.approx(1 / 6) and d["std"] == pytest.approx(2**-0.5)
+    assert d["se"] == pytest.approx(0.5) and d["positive"] == 1 and d["seeds"] == 2
+    assert res["single_task_D"]["ppo-D-dense - base"]["mean"] == 0.0
+    assert "| ppo-D-dense - ppo-D-sparse | avg_len | 0: +0.667, 1: -0.333 | +0.167 +- 0.500 | 1 of 2 |" in (
+        capsys.readouterr().out
+    )
+    alone = protocol_seeds.pool([protocol_seeds.load_run(runs[0])])  # one seed: no spread
+    assert alone["avg_len"]["ppo-D-dense - ppo-D-sparse"]["se"] is None
+    other_base = run("s2", 2, c1, t, base_hash="other")
+    with pytest.raises(SystemExit):
+        protocol_seeds.main([runs[0], other_base])
+    assert "differ in their bc stamp" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # the same fine-tuning seed twice
+        protocol_seeds.main([runs[1], runs[1]])
+    assert "comes twice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        protocol_seeds.main([str(tmp_path / "nothing")])
+    assert "not a protocol run" in capsys.readouterr().err
+
+
 def test_random_policy_writes_a_loadable_checkpoint(tmp_path):
     """bench/random_policy.py: a BC checkpoint of the initialised parameters, which bc.load_policy
     reads back as they were (benchmarks then start from a checkpoint as eval.py does); a second

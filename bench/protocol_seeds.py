@@ -1,0 +1,135 @@
+"""Fine-tuning-seed spread of the protocol's comparisons: runs of one preset that share a base and
+differ in their fine-tuning seed (`train.py --stage all --finetune-seed N`, `FT_SEED=` with `FROM=`
+in scripts/gpu_paper.sh), pooled.
+
+    python bench/protocol_seeds.py results/paper-k20 runs/k20-ft1 runs/k20-ft2 --out F.json
+
+For each run it takes the paired differences of `pipeline.comparisons()` (dense - sparse, D - ABC,
+each fine-tuned policy - base) on the shared CALVIN chains (Avg. Len.) and single-task episodes in D,
+as the run's summary does; then over the runs, the mean, the standard deviation between fine-tuning
+seeds and the standard error of the mean from that spread, and in how many seeds the difference is
+positive. The evaluation's own standard errors say nothing of the seed; this does. The runs must
+share their base (the `bc` and `value` stamps' hashes) and their evaluation setups (the base's
+chain and single-task stamps), and no fine-tuning seed may come twice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import benchlib  # noqa: F401  (puts the repo root on sys.path)
+import numpy as np
+
+from rftf_jax import pipeline
+
+# stamps that must be the same in every pooled run: the base, and the base's evaluations (the setups)
+SHARED = ("bc", "value", "eval-base", "tasks-bc-all-D")
+
+
+def load_run(root: str | Path) -> dict:
+    """A finished protocol run's fine-tuning seed, shared stamps' hashes and paired differences.
+
+    Returns {"dir", "finetune_seed", "shared": {step: hash}, "paired": {"avg_len": {comparison:
+    {"mean", "se", "n"}}, "single_task_D": {...}}}; raises ValueError for a run without the stamps.
+    """
+    root = Path(root)
+    preset = root / "preset.json"
+    if not preset.exists():
+        raise ValueError(f"{root} has no preset.json: not a protocol run (train.py --stage all --out)")
+    saved = json.loads(preset.read_text())
+    stamps = {}
+    for name in SHARED + tuple(f"eval-{p}" for p in pipeline._POLICIES[1:]):
+        path = root / "stages" / f"{name}.json"
+        if not path.exists():
+            raise ValueError(f"{root} has no {name} stamp: run it to the end first")
+        stamps[name] = json.loads(path.read_text())
+    chains = {p: stamps[f"eval-{p}"]["result"].get("chain_lengths") for p in pipeline._POLICIES}
+    tasks = {}
+    for p in pipeline._POLICIES:
+        path = root / "stages" / f"tasks-{pipeline._task_key(p)}.json"
+        tasks[p] = json.loads(path.read_text())["result"].get("success") if path.exists() else None
+    seed = saved.get("finetune_seed")
+    return {
+        "dir": str(root),
+        "finetune_seed": saved["seed"] if seed is None else seed,
+        "shared": {n: stamps[n]["hash"] for n in SHARED},
+        "paired": {
+            "avg_len": pipeline._paired(chains, replicas=len(saved["eval_seeds"])),
+            "single_task_D": pipeline._paired(tasks),
+        },
+    }
+
+
+def pool(runs: list[dict]) -> dict:
+    """Per comparison and measure: each seed's paired mean, then over the seeds mean, std (ddof 1),
+    se = std / sqrt(seeds) (None for one seed) and how many are positive. A comparison missing in
+    some run is pooled over the runs that have it."""
+    if len({r["finetune_seed"] for r in runs}) != len(runs):
+        raise ValueError(f"a fine-tuning seed comes twice: {[r['finetune_seed'] for r in runs]}")
+    for r in runs[1:]:
+        for step, h in r["shared"].items():
+            if h != runs[0]["shared"][step]:
+                raise ValueError(
+                    f"{r['dir']} and {runs[0]['dir']} differ in their {step} stamp: "
+                    "not the same base or setups"
+                )
+    out = {}
+    for measure in ("avg_len", "single_task_D"):
+        out[measure] = {}
+        for a, b in pipeline.comparisons():
+            key = f"{a} - {b}"
+            per = {r["finetune_seed"]: r["paired"][measure][key] for r in runs if key in r["paired"][measure]}
+            if not per:
+                continue
+            means = np.array([v["mean"] for v in per.values()])
+            std = float(means.std(ddof=1)) if means.size > 1 else None  # one seed: no spread
+            out[measure][key] = {
+                "per_seed": {str(s): v for s, v in per.items()},
+                "mean": float(means.mean()),
+                "std": std,
+                "se": None if std is None else std / float(np.sqrt(means.size)),
+                "seeds": int(means.size),
+                "positive": int((means > 0).sum()),
+            }
+    return out
+
+
+def render(pooled: dict) -> str:
+    """A markdown table: each comparison's per-seed means and their mean +- se over the seeds."""
+    lines = [
+        "| comparison | measure | per fine-tuning seed | mean +- se over seeds | positive |",
+        "|---|---|---|---|---|",
+    ]
+    for measure, rows in pooled.items():
+        for key, v in rows.items():
+            seeds = ", ".join(f"{s}: {p['mean']:+.3f}" for s, p in v["per_seed"].items())
+            over = f"{v['mean']:+.3f}" + ("" if v["se"] is None else f" +- {v['se']:.3f}")
+            n = f"{v['positive']} of {v['seeds']}"
+            lines.append(f"| {key} | {measure} | {seeds} | {over} | {n} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("runs", nargs="+", help="protocol run directories (train.py --stage all --out)")
+    parser.add_argument("--out", default=None, help="write the pooled differences as JSON here")
+    args = parser.parse_args(argv)
+    try:
+        runs = [load_run(d) for d in args.runs]
+        pooled = pool(runs)
+    except ValueError as err:
+        parser.error(str(err))
+    print(render(pooled), end="")
+    if args.out:
+        result = {"runs": [{k: r[k] for k in ("dir", "finetune_seed")} for r in runs], **pooled}
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -5,8 +5,8 @@ in scripts/gpu_paper.sh), pooled.
     python bench/protocol_seeds.py results/paper-k20 runs/k20-ft1 runs/k20-ft2 --out F.json
 
 For each run it takes the paired differences of `pipeline.comparisons()` (dense - sparse, D - ABC,
-each fine-tuned policy - base) on the shared CALVIN chains (Avg. Len.) and single-task episodes in D,
-as the run's summary does; then over the runs, the mean, the standard deviation between fine-tuning
+each fine-tuned policy - base) on the shared CALVIN chains (Avg. Len.) and single-task episodes in D
+from the run's summary.json; then over the runs, the mean, the standard deviation between fine-tuning
 seeds and the standard error of the mean from that spread, and in how many seeds the difference is
 positive. The evaluation's own standard errors say nothing of the seed; this does. The runs must
 share their base (the `bc` and `value` stamps' hashes) and their evaluation setups (the base's
@@ -30,36 +30,31 @@ SHARED = ("bc", "value", "eval-base", "tasks-bc-all-D")
 
 
 def load_run(root: str | Path) -> dict:
-    """A finished protocol run's fine-tuning seed, shared stamps' hashes and paired differences.
+    """A protocol run's fine-tuning seed, shared stamps' hashes and paired differences (its
+    summary.json's, which `pipeline.run` and `train.py --stage report` write).
 
     Returns {"dir", "finetune_seed", "shared": {step: hash}, "paired": {"avg_len": {comparison:
-    {"mean", "se", "n"}}, "single_task_D": {...}}}; raises ValueError for a run without the stamps.
+    {"mean", "se", "n"}}, "single_task_D": {...}}}; raises ValueError for a run without them.
     """
     root = Path(root)
-    preset = root / "preset.json"
+    preset, summary = root / "preset.json", root / "summary.json"
     if not preset.exists():
         raise ValueError(f"{root} has no preset.json: not a protocol run (train.py --stage all --out)")
-    saved = json.loads(preset.read_text())
-    stamps = {}
-    for name in SHARED + tuple(f"eval-{p}" for p in pipeline._POLICIES[1:]):
+    if not summary.exists():
+        raise ValueError(f"{root} has no summary.json: write it with train.py --stage report --out {root}")
+    shared = {}
+    for name in SHARED:
         path = root / "stages" / f"{name}.json"
         if not path.exists():
             raise ValueError(f"{root} has no {name} stamp: run it to the end first")
-        stamps[name] = json.loads(path.read_text())
-    chains = {p: stamps[f"eval-{p}"]["result"].get("chain_lengths") for p in pipeline._POLICIES}
-    tasks = {}
-    for p in pipeline._POLICIES:
-        path = root / "stages" / f"tasks-{pipeline._task_key(p)}.json"
-        tasks[p] = json.loads(path.read_text())["result"].get("success") if path.exists() else None
-    seed = saved.get("finetune_seed")
+        shared[name] = json.loads(path.read_text())["hash"]
+    seed = json.loads(preset.read_text())["seed"]
+    s = json.loads(summary.read_text())
     return {
         "dir": str(root),
-        "finetune_seed": saved["seed"] if seed is None else seed,
-        "shared": {n: stamps[n]["hash"] for n in SHARED},
-        "paired": {
-            "avg_len": pipeline._paired(chains, replicas=len(saved["eval_seeds"])),
-            "single_task_D": pipeline._paired(tasks),
-        },
+        "finetune_seed": seed if s.get("finetune_seed") is None else s["finetune_seed"],
+        "shared": shared,
+        "paired": s["paired"],
     }
 
 

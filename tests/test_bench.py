@@ -578,23 +578,26 @@ def test_sweep_seeds_pairs_runs_within_each_training_seed(tmp_path, capsys):
 def test_protocol_seeds_pools_the_paired_differences_over_finetuning_seeds(tmp_path, capsys):
     import protocol_seeds
 
+    from rftf_jax import pipeline
+
     def run(name, finetune_seed, chains, tasks, base_hash="b"):
-        """A finished run: chains and tasks map each policy to its per-item lists (1 evaluation seed)."""
+        """A finished run: chains and tasks map each policy to its per-item lists (1 evaluation seed);
+        its summary's paired differences as the pipeline computes them from those lists."""
         root = tmp_path / name
         (root / "stages").mkdir(parents=True)
         preset = {"seed": 0, "finetune_seed": finetune_seed, "eval_seeds": [0]}
         (root / "preset.json").write_text(json.dumps(preset))
+        paired = {"avg_len": pipeline._paired(chains), "single_task_D": pipeline._paired(tasks)}
+        (root / "summary.json").write_text(json.dumps({"finetune_seed": finetune_seed, "paired": paired}))
 
         def stamp(step, result, h):
             (root / "stages" / f"{step}.json").write_text(json.dumps({"hash": h, "result": result}))
 
+        # the stamps every pooled run must share: its base and the base's evaluations (the setups)
         for step in ("bc", "value"):
             stamp(step, {}, base_hash)
-        for policy, lengths in chains.items():
-            stamp(f"eval-{policy}", {"chain_lengths": lengths}, "e" if policy == "base" else name)
-        for policy, success in tasks.items():
-            key = "bc-all-D" if policy == "base" else f"{policy}-D"
-            stamp(f"tasks-{key}", {"success": success}, "t" if policy == "base" else name)
+        stamp("eval-base", {"chain_lengths": chains["base"]}, "e")
+        stamp("tasks-bc-all-D", {"success": tasks["base"]}, "t")
         return str(root)
 
     policies = ["base", "ppo-ABC-dense", "ppo-ABC-sparse", "ppo-D-dense", "ppo-D-sparse"]
@@ -631,6 +634,10 @@ def test_protocol_seeds_pools_the_paired_differences_over_finetuning_seeds(tmp_p
     with pytest.raises(SystemExit):
         protocol_seeds.main([str(tmp_path / "nothing")])
     assert "not a protocol run" in capsys.readouterr().err
+    (tmp_path / "s1" / "summary.json").unlink()
+    with pytest.raises(SystemExit):
+        protocol_seeds.main(runs)
+    assert "has no summary.json" in capsys.readouterr().err
 
 
 def test_random_policy_writes_a_loadable_checkpoint(tmp_path):

@@ -102,6 +102,10 @@ def main(argv: list[str] | None = None) -> int:
         help="all: the fine-tuning runs' seed (default: --seed); another repeats fine-tuning from one base",
     )  # fmt: skip
     parser.add_argument(
+        "--ppo-scenes", choices=("ABC,D", "ABC", "D"), default=None,
+        help="all: the settings to fine-tune in (default ABC,D); D alone halves another --finetune-seed",
+    )  # fmt: skip
+    parser.add_argument(
         "--workers",
         type=int,
         default=None,
@@ -178,11 +182,15 @@ def _all(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         cpu = jax.default_backend() == "cpu" and args.mesh is None
         workers = min(2, os.cpu_count() or 1) if cpu else 1
     preset = None  # the named one
+    changes = {}
     if args.finetune_seed is not None:
+        changes["finetune_seed"] = args.finetune_seed
+    if args.ppo_scenes is not None:
+        changes["ppo_scenes"] = tuple(args.ppo_scenes.split(","))
+    if changes:
         import dataclasses
 
-        named = pipeline.get_preset(args.preset, args.seed)
-        preset = dataclasses.replace(named, finetune_seed=args.finetune_seed)
+        preset = dataclasses.replace(pipeline.get_preset(args.preset, args.seed), **changes)
     try:
         pipeline.run(
             args.preset, out=args.out, seed=args.seed, impl=args.impl, until=args.until, mesh=args.mesh,

@@ -38,6 +38,7 @@ from rftf_jax import bc, checkpoint, experts, finetune, models, value_train
 EVAL_SCENE = "D"
 TRAIN_SCENES = "ABC"
 PPO_RUNS = (("ABC", "dense"), ("ABC", "sparse"), ("D", "dense"), ("D", "sparse"))
+PPO_SCENES = ("ABC", "D")
 LEVELS = ("L1", "L2", "L3", "L4", "L5", "avg_len")
 # the summary's backend where no step ran in the process that wrote it (`report`, a rerun that skipped all)
 FROM_STAMPS = "report of the stamps"
@@ -66,6 +67,9 @@ class Preset:
       finetune_seed: the fine-tuning runs' seed (None: the run's `seed`, which every stage takes).
         Another value repeats fine-tuning from the same base: only the ppo steps' configs change, so
         a copy of a run's base steps (`scripts/gpu_paper.sh` FROM=) skips them.
+      ppo_scenes: the settings fine-tuned (dense and sparse in each): "ABC" (generalisation) and "D"
+        (adaptation). ("D",) halves the work of another fine-tuning seed; the steps' stamps do not
+        depend on it, so the same directory run again with both adds the ABC runs.
     """
 
     demo_episodes: int
@@ -86,6 +90,7 @@ class Preset:
     task_episodes: int
     demo_exec_noise: float = 0.0
     finetune_seed: int | None = None
+    ppo_scenes: tuple[str, ...] = PPO_SCENES
 
 
 # CPU checks in scene A (docs/results.md): on 3 handle/button tasks, demonstrations with noise on the
@@ -468,6 +473,15 @@ def _mean_std(per_seed: list[dict]) -> dict:
     }
 
 
+def ppo_runs(preset: Preset) -> list[tuple[str, str]]:
+    """The (scenes, reward) fine-tuning runs of `preset`: PPO_RUNS in the settings of `ppo_scenes`."""
+    scenes = tuple(preset.ppo_scenes)
+    unknown = sorted(set(scenes) - set(PPO_SCENES))
+    if unknown or not scenes:
+        raise ValueError(f"ppo_scenes must name some of 'ABC' and 'D', got {scenes!r}")
+    return [(s, r) for s, r in PPO_RUNS if s in scenes]
+
+
 def step_names(preset: Preset) -> list[str]:
     """The protocol's steps in the order they run (the names of `stages/<step>.json` and of --until).
 
@@ -482,7 +496,7 @@ def step_names(preset: Preset) -> list[str]:
     names += ["value", "value-check"]
     if preset.task_episodes:
         names += [f"tasks-bc-k{k}-D" for k in preset.bc_budgets]
-    ppo = [f"ppo-{s}-{r}" for s, r in PPO_RUNS]
+    ppo = [f"ppo-{s}-{r}" for s, r in ppo_runs(preset)]
     names += ppo + ["eval-base"] + [f"eval-{n}" for n in ppo]
     if preset.task_episodes:
         names += ["tasks-bc-all-D", "tasks-bc-all-ABC"] + [f"tasks-{n}-D" for n in ppo]
@@ -780,7 +794,7 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
 
     # -- fine-tuning ---------------------------------------------------------------------------------
     ppo_paths = {}
-    for scenes, reward in PPO_RUNS:
+    for scenes, reward in ppo_runs(preset):
         name = f"ppo-{scenes}-{reward}"
         path = root / "ppo" / f"{scenes}-{reward}"
         cfg = dataclasses.replace(preset.ppo, dense=reward == "dense")
@@ -875,6 +889,7 @@ def report(out: str | os.PathLike, progress: bool = True) -> dict:
     preset = types.SimpleNamespace(
         bc=types.SimpleNamespace(demos_per_task=saved["bc"].get("demos_per_task")),
         finetune_seed=saved.get("finetune_seed"),
+        ppo_scenes=tuple(saved.get("ppo_scenes", PPO_SCENES)),
         bc_budgets=tuple(saved["bc_budgets"]),
         task_episodes=saved["task_episodes"],
         eval_sequences=saved["eval_sequences"],
@@ -976,6 +991,7 @@ def _summary(name, preset, r: Runner, root: Path, evals, tasks, ppo_paths, wall,
         "base_demos_per_task": preset.bc.demos_per_task,
         # None: fine-tuning took the run's seed, as every stage does
         "finetune_seed": preset.finetune_seed,
+        "ppo_scenes": list(preset.ppo_scenes),
         "value": {"epochs": value_rows, "check": r.results.get("value-check")},
         "finetune": {n: r.results[n] for n in ppo_paths if n in r.results} | {"curves": curves},
         "eval": {
@@ -1090,7 +1106,12 @@ def render_markdown(s: dict) -> str:
         f"Evaluation: {n} CALVIN chains in scene {s['eval']['scene']}, {s['eval']['max_steps']} steps per "
         f"subtask, evaluation phrasings; mean ± std over {seeds} evaluation seeds (one training run each"
         + (f"; fine-tuning seed {s['finetune_seed']}" if s.get("finetune_seed") is not None else "")
-        + ").",
+        + ")."
+        + (
+            f" Fine-tuned in {' and '.join(s['ppo_scenes'])} only: the other setting's rows read 'not run'."
+            if len(s.get("ppo_scenes", PPO_SCENES)) < len(PPO_SCENES)
+            else ""
+        ),
         "",
         "## Table 1: generalisation (fine-tuned in A, B, C; evaluated in D)",
         "",

@@ -8,6 +8,7 @@
 #   PRESET=paper-k20 RES=runs/paper-k20 WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # its own base
 #   PRESET=paper-k20 FT_SEED=1 RES=runs/k20-ft1 FROM=runs/paper-k20 WORKERS=2 bash scripts/gpu_paper.sh
 #     # fine-tuning seed 1 from session 45's base (carry/ckpt_{bc,value}.tar, carry/stamps.tar)
+#   PPO_SCENES=D FT_SEED=2 ...: the same in D only (train.py --ppo-scenes D), half the work
 # RES under an ignored directory (runs/) survives between calls on a warm machine; a tracked one
 # (results/paper) is overwritten there by this checkout's copy at every call, so resuming it needs
 # carry/ (scripts/paper_carry.sh).
@@ -69,7 +70,8 @@ WORKERS=${WORKERS:-1}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 t0=$(date +%s)
 timeout "${BUDGET:-520}" python train.py --stage all --preset "$PRESET" --out "$RES" --workers "$WORKERS" \
-  ${UNTIL:+--until "$UNTIL"} ${DETERMINISTIC:+--deterministic} ${FT_SEED:+--finetune-seed "$FT_SEED"} 2>&1 | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
+  ${UNTIL:+--until "$UNTIL"} ${DETERMINISTIC:+--deterministic} ${FT_SEED:+--finetune-seed "$FT_SEED"} \
+  ${PPO_SCENES:+--ppo-scenes "$PPO_SCENES"} 2>&1 | tr '\r' '\n' | grep -v '^$' >"$OUT/paper.log"
 code=${PIPESTATUS[0]}
 # a worker started by the process `timeout` stopped would run on into the next call
 pkill -f "rftf_jax.pipeline" && sleep 2
@@ -84,7 +86,7 @@ wanted() {  # wanted CONSUMER_STEP...: true while some consumer has no stamp yet
   for s in "$@"; do [ -f "$RES/stages/$s.json" ] || return 0; done
   return 1
 }
-ppo_steps="ppo-ABC-dense ppo-ABC-sparse ppo-D-dense ppo-D-sparse"
+ppo_steps=$(for s in $(echo "${PPO_SCENES:-ABC,D}" | tr , ' '); do echo "ppo-$s-dense ppo-$s-sparse"; done)
 keep=$(for d in $RES/bc $RES/bc-k* $RES/value $RES/ppo/*-*; do
   [ -d "$d" ] || continue
   case $d in

@@ -60,7 +60,7 @@ def test_two_workers_turn_off_jaxs_preallocation_for_themselves(monkeypatch, tmp
     assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
 
 
-def test_finetune_seed_changes_only_the_presets_finetune_seed(monkeypatch, tmp_path):
+def test_finetune_seed_and_ppo_scenes_change_only_those_preset_fields(monkeypatch, tmp_path):
     from rftf_jax import pipeline
 
     spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
@@ -72,6 +72,10 @@ def test_finetune_seed_changes_only_the_presets_finetune_seed(monkeypatch, tmp_p
     assert train.main(argv) == 0 and train.main([*argv, "--finetune-seed", "3"]) == 0
     assert seen[0] is None  # the named preset, which pipeline.run builds with --seed
     assert seen[1] == dataclasses.replace(pipeline.get_preset("tiny", 2), finetune_seed=3)
+    assert train.main([*argv, "--finetune-seed", "1", "--ppo-scenes", "D"]) == 0
+    assert seen[2] == dataclasses.replace(pipeline.get_preset("tiny", 2), finetune_seed=1, ppo_scenes=("D",))
+    with pytest.raises(SystemExit):
+        train.main([*argv, "--ppo-scenes", "E"])
 
 
 def test_deterministic_flag_reaches_xla_flags_before_jax_starts(tmp_path):

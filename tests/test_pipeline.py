@@ -137,6 +137,13 @@ def test_step_owners():
     assert two["ppo-ABC-sparse"] == two["eval-ppo-ABC-sparse"] == two["eval-base"] == 1
     assert two["ppo-D-dense"] == two["eval-ppo-D-dense"] == two["tasks-ppo-ABC-sparse-D"] == 0
     assert 8 <= sum(two.values()) <= 10  # about half the steps
+    d_only = pipeline.step_names(dataclasses.replace(pipeline.get_preset("tiny"), ppo_scenes=("D",)))
+    abc_runs = [n for n in names if n.startswith(("ppo-ABC", "eval-ppo-ABC", "tasks-ppo-ABC"))]
+    assert len(abc_runs) == 6 and [n for n in names if n not in abc_runs] == d_only
+    # the two runs left still go to two workers, each with its chains
+    assert {two[n] for n in ("ppo-D-dense", "ppo-D-sparse")} == {0, 1}
+    with pytest.raises(ValueError, match="ppo_scenes must name"):
+        pipeline.step_names(dataclasses.replace(pipeline.get_preset("tiny"), ppo_scenes=("E",)))
 
 
 def test_presets():
@@ -356,15 +363,21 @@ def test_the_whole_protocol_runs_small_and_a_rerun_skips_everything(tmp_path):
     base_steps = [n for n in names if not n.startswith(("ppo-", "eval-ppo-", "tasks-ppo-"))]
     for n in base_steps:
         shutil.copy(out / "stages" / f"{n}.json", again / "stages")
-    seeded = dataclasses.replace(micro_preset(), finetune_seed=1)
-    stopped = pipeline.run("micro", out=again, preset=seeded, progress=False, until="ppo-ABC-dense")
-    assert stopped["stopped_after"] == "ppo-ABC-dense"
+    # (in D only: the ABC runs are left out, and D's come first)
+    seeded = dataclasses.replace(micro_preset(), finetune_seed=1, ppo_scenes=("D",))
+    stopped = pipeline.run("micro", out=again, preset=seeded, progress=False, until="ppo-D-dense")
+    assert stopped["stopped_after"] == "ppo-D-dense"
     for n in base_steps:  # not run again
         assert (again / "stages" / f"{n}.json").read_text() == (out / "stages" / f"{n}.json").read_text()
-    new, old = (json.loads((d / "stages" / "ppo-ABC-dense.json").read_text()) for d in (again, out))
+    assert not list((again / "stages").glob("ppo-ABC-*"))
+    new, old = (json.loads((d / "stages" / "ppo-D-dense.json").read_text()) for d in (again, out))
     assert new["config"]["seed"] == 1 and old["config"]["seed"] == 0 and new["hash"] != old["hash"]
     assert new["result"]["last"]["loss"] != old["result"]["last"]["loss"]  # other rollouts
-    assert json.loads((again / "preset.json").read_text())["finetune_seed"] == 1
+    saved = json.loads((again / "preset.json").read_text())
+    assert saved["finetune_seed"] == 1 and saved["ppo_scenes"] == ["D"]
+    partial = pipeline.report(again, progress=False)
+    assert "ppo-ABC-dense" not in partial["missing"] and "eval-ppo-D-dense" in partial["missing"]
+    assert "Fine-tuned in D only" in (again / "summary.md").read_text()
     with pytest.raises(FileNotFoundError, match="no run under"):
         pipeline.report(tmp_path / "nothing", progress=False)
 

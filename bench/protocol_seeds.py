@@ -8,7 +8,10 @@ For each run it takes the paired differences of `pipeline.comparisons()` (dense 
 each fine-tuned policy - base) on the shared CALVIN chains (Avg. Len.) and single-task episodes in D
 from the run's summary.json; then over the runs, the mean, the standard deviation between fine-tuning
 seeds and the standard error of the mean from that spread, and in how many seeds the difference is
-positive. The evaluation's own standard errors say nothing of the seed; this does. The runs must
+positive. The evaluation's own standard errors say nothing of the seed; this does. Beside it, the
+standard error the same mean would have from the evaluations' errors alone (sqrt(sum se_i^2) / n):
+with few seeds the spread's estimate is rough, and a spread no wider than this one says the seed
+added little. The runs must
 share their base (the `bc` and `value` stamps' hashes) and their evaluation setups (the base's
 chain and single-task stamps), and no fine-tuning seed may come twice.
 """
@@ -60,7 +63,8 @@ def load_run(root: str | Path) -> dict:
 
 def pool(runs: list[dict]) -> dict:
     """Per comparison and measure: each seed's paired mean, then over the seeds mean, std (ddof 1),
-    se = std / sqrt(seeds) (None for one seed) and how many are positive. A comparison missing in
+    se = std / sqrt(seeds) (None for one seed), eval_se = sqrt(sum of the seeds' paired se^2) / seeds
+    (the mean's error from the evaluations alone) and how many are positive. A comparison missing in
     some run is pooled over the runs that have it."""
     if len({r["finetune_seed"] for r in runs}) != len(runs):
         raise ValueError(f"a fine-tuning seed comes twice: {[r['finetune_seed'] for r in runs]}")
@@ -86,6 +90,7 @@ def pool(runs: list[dict]) -> dict:
                 "mean": float(means.mean()),
                 "std": std,
                 "se": None if std is None else std / float(np.sqrt(means.size)),
+                "eval_se": float(np.sqrt(sum(v["se"] ** 2 for v in per.values()))) / means.size,
                 "seeds": int(means.size),
                 "positive": int((means > 0).sum()),
             }
@@ -95,15 +100,15 @@ def pool(runs: list[dict]) -> dict:
 def render(pooled: dict) -> str:
     """A markdown table: each comparison's per-seed means and their mean +- se over the seeds."""
     lines = [
-        "| comparison | measure | per fine-tuning seed | mean +- se over seeds | positive |",
-        "|---|---|---|---|---|",
+        "| comparison | measure | per fine-tuning seed | mean +- se over seeds | eval. se | positive |",
+        "|---|---|---|---|---|---|",
     ]
     for measure, rows in pooled.items():
         for key, v in rows.items():
             seeds = ", ".join(f"{s}: {p['mean']:+.3f}" for s, p in v["per_seed"].items())
             over = f"{v['mean']:+.3f}" + ("" if v["se"] is None else f" +- {v['se']:.3f}")
             n = f"{v['positive']} of {v['seeds']}"
-            lines.append(f"| {key} | {measure} | {seeds} | {over} | {n} |")
+            lines.append(f"| {key} | {measure} | {seeds} | {over} | {v['eval_se']:.3f} | {n} |")
     return "\n".join(lines) + "\n"
 
 

@@ -618,10 +618,12 @@ def test_protocol_seeds_pools_the_paired_differences_over_finetuning_seeds(tmp_p
     # over the seeds: mean 1/6, std (ddof 1) of a spread of 1 is 1 / sqrt(2), se that / sqrt(2)
     assert d["mean"] == pytest.approx(1 / 6) and d["std"] == pytest.approx(2**-0.5)
     assert d["se"] == pytest.approx(0.5) and d["positive"] == 1 and d["seeds"] == 2
+    # each seed's paired se: std of [1, 1, 0] and of [0, -1, 0] (ddof 1) over sqrt(3 chains), 1/3;
+    # the mean of the two from the evaluations alone: sqrt(2 / 9) / 2
+    assert d["eval_se"] == pytest.approx((2 / 9) ** 0.5 / 2)
     assert res["single_task_D"]["ppo-D-dense - base"]["mean"] == 0.0
-    assert "| ppo-D-dense - ppo-D-sparse | avg_len | 0: +0.667, 1: -0.333 | +0.167 +- 0.500 | 1 of 2 |" in (
-        capsys.readouterr().out
-    )
+    row = "| ppo-D-dense - ppo-D-sparse | avg_len | 0: +0.667, 1: -0.333 | +0.167 +- 0.500 | 0.236 | 1 of 2 |"
+    assert row in capsys.readouterr().out
     alone = protocol_seeds.pool([protocol_seeds.load_run(runs[0])])  # one seed: no spread
     assert alone["avg_len"]["ppo-D-dense - ppo-D-sparse"]["se"] is None
     other_base = run("s2", 2, c1, t, base_hash="other")

@@ -11,9 +11,8 @@ seeds and the standard error of the mean from that spread, and in how many seeds
 positive. The evaluation's own standard errors say nothing of the seed; this does. Beside it, the
 standard error the same mean would have from the evaluations' errors alone (sqrt(sum se_i^2) / n):
 with few seeds the spread's estimate is rough, and a spread no wider than this one says the seed
-added little. The runs must
-share their base (the `bc` and `value` stamps' hashes) and their evaluation setups (the base's
-chain and single-task stamps), and no fine-tuning seed may come twice.
+added little. The runs must share their base (the `bc` and `value` stamps' hashes) and their
+evaluation setups (the base's chain and single-task stamps), and no fine-tuning seed may come twice.
 """
 
 from __future__ import annotations

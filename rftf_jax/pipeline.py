@@ -37,8 +37,8 @@ from rftf_jax import bc, checkpoint, experts, finetune, models, value_train
 
 EVAL_SCENE = "D"
 TRAIN_SCENES = "ABC"
-PPO_RUNS = (("ABC", "dense"), ("ABC", "sparse"), ("D", "dense"), ("D", "sparse"))
-PPO_SCENES = ("ABC", "D")
+PPO_SCENES = ("ABC", "D")  # generalisation (Table 1) and adaptation (Table 2)
+PPO_RUNS = tuple((s, r) for s in PPO_SCENES for r in ("dense", "sparse"))
 LEVELS = ("L1", "L2", "L3", "L4", "L5", "avg_len")
 # the summary's backend where no step ran in the process that wrote it (`report`, a rerun that skipped all)
 FROM_STAMPS = "report of the stamps"
@@ -535,9 +535,9 @@ def run(
       worker: this process's index (the started workers pass theirs).
     """
     preset = preset if preset is not None else get_preset(preset_name, seed)
-    if until is not None and until not in step_names(preset):
-        names = ", ".join(step_names(preset))
-        raise ValueError(f"unknown step {until!r} for --until; the steps are: {names}")
+    names = step_names(preset)  # checks ppo_scenes before any step runs
+    if until is not None and until not in names:
+        raise ValueError(f"unknown step {until!r} for --until; the steps are: {', '.join(names)}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     if workers > 1 and mesh is not None:
@@ -794,12 +794,12 @@ def _protocol(preset: Preset, preset_name: str, root: Path, r: Runner, seed: int
 
     # -- fine-tuning ---------------------------------------------------------------------------------
     ppo_paths = {}
+    ft_seed = seed if preset.finetune_seed is None else preset.finetune_seed
     for scenes, reward in ppo_runs(preset):
         name = f"ppo-{scenes}-{reward}"
         path = root / "ppo" / f"{scenes}-{reward}"
         cfg = dataclasses.replace(preset.ppo, dense=reward == "dense")
         iterations = max(1, -(-preset.ppo_episodes // cfg.num_envs))
-        ft_seed = seed if preset.finetune_seed is None else preset.finetune_seed
 
         def ppo_fn(cfg=cfg, path=path, scenes=scenes, iterations=iterations, ft_seed=ft_seed):
             policy, _ = bc.load_policy(bc_path)

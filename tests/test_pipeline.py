@@ -129,7 +129,7 @@ def test_a_field_added_later_keeps_old_stamps_valid_at_its_default():
     assert pipeline._jsonable(dataclasses.replace(ppo_cfg, kl_estimator="k2"))["kl_estimator"] == "k2"
 
 
-def test_step_owners():
+def test_step_owners(tmp_path):
     names = pipeline.step_names(pipeline.get_preset("tiny"))
     assert {pipeline.step_owner(n, 1) for n in names} == {0}
     two = {n: pipeline.step_owner(n, 2) for n in names}
@@ -142,8 +142,12 @@ def test_step_owners():
     assert len(abc_runs) == 6 and [n for n in names if n not in abc_runs] == d_only
     # the two runs left still go to two workers, each with its chains
     assert {two[n] for n in ("ppo-D-dense", "ppo-D-sparse")} == {0, 1}
+    bad = dataclasses.replace(pipeline.get_preset("tiny"), ppo_scenes=("E",))
     with pytest.raises(ValueError, match="ppo_scenes must name"):
-        pipeline.step_names(dataclasses.replace(pipeline.get_preset("tiny"), ppo_scenes=("E",)))
+        pipeline.step_names(bad)
+    with pytest.raises(ValueError, match="ppo_scenes must name"):  # before any step runs
+        pipeline.run("tiny", out=tmp_path / "bad", preset=bad, progress=False)
+    assert not (tmp_path / "bad").exists()
 
 
 def test_presets():

@@ -1,7 +1,7 @@
 """rftf-jax command line: `python train.py --stage <stage> [--env ABC] ...`.
 
   all     the whole protocol (demos -> bc -> value -> ppo in ABC and D, dense and sparse -> evaluation in
-          D) at --preset tiny (CPU, minutes) or paper (one GPU), into results/<preset>/ with summary.md;
+          D) at --preset tiny (CPU, minutes) or paper-k20 (the default; one GPU), into results/<preset>/;
           finished steps are skipped on a rerun, interrupted ones resume.
   scenes  build the four scenes, run a short scripted motion in a batch that mixes them, print a summary.
   demos   run the scripted experts in batched episodes and write a demonstration dataset (--out).
@@ -79,9 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     parser.add_argument(
         "--preset",
-        default="paper",
+        default="paper-k20",  # pipeline.DEFAULT_PRESET (not imported here: --help stays fast)
         choices=("paper", "paper-tuned", "paper-k20", "paper-token", "paper-rel", "paper-handles", "tiny"),
-        help="model and training sizes (rftf_jax/pipeline.py, PRESETS)",
+        help="model and training sizes (default paper-k20: the default base policy, BC on 20 demonstrations "
+        "a task; rftf_jax/pipeline.py, PRESETS)",
     )
     parser.add_argument(
         "--devices", default="1", help="ppo, all: devices to split the env batch over: N or 'all' (default 1)"
@@ -102,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         help="all: the fine-tuning runs' seed (default: --seed); another repeats fine-tuning from one base",
     )  # fmt: skip
     parser.add_argument(
-        "--ppo-scenes", choices=("ABC,D", "ABC", "D"), default=None,
+        "--ppo-scenes", choices=("ABC,D", "ABC", "D"), default=None, metavar="{ABC,D|ABC|D}",
         help="all: the settings to fine-tune in (default ABC,D); D alone halves another --finetune-seed",
     )  # fmt: skip
     parser.add_argument(

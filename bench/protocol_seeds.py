@@ -13,6 +13,11 @@ standard error the same mean would have from the evaluations' errors alone (sqrt
 with few seeds the spread's estimate is rough, and a spread no wider than this one says the seed
 added little. The runs must share their base (the `bc` and `value` stamps' hashes) and their
 evaluation setups (the base's chain and single-task stamps), and no fine-tuning seed may come twice.
+
+The fine-tuning curves (`ppo/<run>.metrics.jsonl`) are pooled too: per run and iteration the mean
+and se over the seeds of the training rollouts' success, and of its dense - sparse difference, which
+is paired (a seed's dense and sparse runs draw the same setups every iteration). `--figure` draws
+them (`plots.seed_curves`).
 """
 
 from __future__ import annotations
@@ -36,8 +41,11 @@ def load_run(root: str | Path) -> dict:
     summary.json's, which `pipeline.run` and `train.py --stage report` write).
 
     Returns {"dir", "finetune_seed", "shared": {step: hash}, "paired": {"avg_len": {comparison:
-    {"mean", "se", "n"}}, "single_task_D": {...}}}; raises ValueError for a run without them.
+    {"mean", "se", "n"}}, "single_task_D": {...}}, "curves": {run: [metrics row per iteration]}};
+    raises ValueError for a run without them.
     """
+    from rftf_jax.checkpoint import read_log
+
     root = Path(root)
     preset, summary = root / "preset.json", root / "summary.json"
     if not preset.exists():
@@ -57,7 +65,48 @@ def load_run(root: str | Path) -> dict:
         "finetune_seed": seed if s.get("finetune_seed") is None else s["finetune_seed"],
         "shared": shared,
         "paired": s["paired"],
+        "curves": {
+            f"ppo-{f.name.removesuffix('.metrics.jsonl')}": read_log(f)
+            for f in sorted((root / "ppo").glob("*.metrics.jsonl"))
+        },
     }
+
+
+def _over_seeds(x: np.ndarray) -> tuple[list[float], list[float] | None]:
+    """[seeds, points] -> the mean and the se over seeds (std ddof 1 / sqrt(seeds); None for one)."""
+    se = None if len(x) < 2 else (x.std(axis=0, ddof=1) / np.sqrt(len(x))).tolist()
+    return x.mean(axis=0).tolist(), se
+
+
+def pool_curves(runs: list[dict]) -> dict:
+    """Per fine-tuning run that every seed has (with the same episode counts), the training success
+    rate's mean and se over the seeds at each iteration; and per setting with both rewards the
+    paired dense - sparse difference, likewise. Returns {name: {"episodes", "mean", "se", "seeds"}},
+    the differences named "<ppo-S-dense> - <ppo-S-sparse>"."""
+
+    def success(run: dict, name: str) -> tuple[list, list] | None:
+        rows = run["curves"].get(name) or []
+        return ([r["episodes"] for r in rows], [r["success_rate"] for r in rows]) if rows else None
+
+    names = sorted(set.intersection(*(set(r["curves"]) for r in runs)))
+    out = {}
+    for name in names:
+        got = [success(r, name) for r in runs]
+        if any(g is None for g in got) or any(g[0] != got[0][0] for g in got):
+            continue  # a seed without it, or cut at another iteration: nothing to pool point by point
+        mean, se = _over_seeds(np.array([g[1] for g in got], dtype=np.float64))
+        out[name] = {"episodes": got[0][0], "mean": mean, "se": se, "seeds": len(runs)}
+    for name in [n for n in names if n.endswith("-dense")]:
+        other = name.removesuffix("-dense") + "-sparse"
+        if name in out and other in out and out[name]["episodes"] == out[other]["episodes"]:
+            diff = np.array([
+                np.subtract(success(r, name)[1], success(r, other)[1]) for r in runs
+            ])  # fmt: skip
+            mean, se = _over_seeds(diff)
+            out[f"{name} - {other}"] = {
+                "episodes": out[name]["episodes"], "mean": mean, "se": se, "seeds": len(runs)
+            }  # fmt: skip
+    return out
 
 
 def pool(runs: list[dict]) -> dict:
@@ -117,16 +166,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("runs", nargs="+", help="protocol run directories (train.py --stage all --out)")
     parser.add_argument("--out", default=None, help="write the pooled differences as JSON here")
+    parser.add_argument("--figure", default=None, help="draw the pooled fine-tuning curves here (PNG)")
     args = parser.parse_args(argv)
     try:
         runs = [load_run(d) for d in args.runs]
         pooled = pool(runs)
     except ValueError as err:
         parser.error(str(err))
+    curves = pool_curves(runs)
     print(render(pooled), end="")
     if args.out:
         result = {"runs": [{k: r[k] for k in ("dir", "finetune_seed")} for r in runs], **pooled}
-        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+        Path(args.out).write_text(json.dumps({**result, "curves": curves}, indent=2) + "\n")
+    if args.figure:
+        from rftf_jax import plots
+
+        print(f"figure: {plots.seed_curves(curves, args.figure)}", file=sys.stderr)
     return 0
 
 

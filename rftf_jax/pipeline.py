@@ -234,6 +234,14 @@ def _paper_k20() -> Preset:
     return dataclasses.replace(p, bc=dataclasses.replace(p.bc, demos_per_task=20))
 
 
+# What `train.py` runs without --preset, and so the default base policy: BC on 20 demonstrations a
+# task. #5 asks for the budget that leaves room to improve in D; 20 a task is the best budget in D in
+# every rebuild (session 43: 38.6% over three BC seeds against 28.3% for all the data; the mean of
+# four rebuilds 37.2%), below the issue's 40-85% band. With `paper-tuned`'s fine-tuning from it, RFTF
+# in D beat the base and dense beat sparse on single tasks in D in 5 of 5 fine-tuning seeds
+# (sessions 45-47, results/paper-k20-seeds.md). `paper` keeps the paper's fine-tuning and all the data.
+DEFAULT_PRESET = "paper-k20"
+
 PRESETS: dict[str, Callable[[], Preset]] = {
     "tiny": _tiny,
     "paper": _paper,

@@ -1,6 +1,7 @@
 """Figures of a protocol run as PNG (matplotlib, the `plot` extra): the value model's training (the
 paper's Figure 3), value curves over an episode's time (Figure 4), the fine-tuning curves, a
-fine-tuning sweep's held-out success (`sweep_curves`) and the base policy's single-task success against
+fine-tuning sweep's held-out success (`sweep_curves`), fine-tuning curves pooled over seeds
+(`seed_curves`) and the base policy's single-task success against
 its demonstration budget (`budget_curve`).
 
     from rftf_jax import plots
@@ -114,6 +115,32 @@ def finetune_curves(curves: dict[str, list[dict]], path) -> Path:
     ax_s.set(xlabel="episodes", ylabel="success rate (training rollouts)", title="fine-tuning")
     ax_k.set(xlabel="episodes", ylabel="KL to the base policy", title="fine-tuning: KL")
     ax_s.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def seed_curves(pooled: dict[str, dict], path) -> Path:
+    """Fine-tuning curves pooled over fine-tuning seeds (`bench/protocol_seeds.py`'s `pool_curves`):
+    left, each run's training success, mean +- se over the seeds against episodes; right, the paired
+    dense - sparse differences likewise, with zero marked."""
+    plt = _plt()
+    fig, (ax_s, ax_d) = plt.subplots(1, 2, figsize=(9, 3.2))
+    for name, c in pooled.items():
+        ax = ax_d if " - " in name else ax_s
+        eps, mean = np.asarray(c["episodes"]), np.asarray(c["mean"])
+        style = "--" if name.endswith("sparse") and ax is ax_s else "-"
+        (line,) = ax.plot(eps, mean, style, marker=".", label=f"{name} ({c['seeds']} seeds)")
+        if c["se"] is not None:
+            se = np.asarray(c["se"])
+            ax.fill_between(eps, mean - se, mean + se, color=line.get_color(), alpha=0.2, lw=0)
+    ax_d.axhline(0.0, color="0.5", lw=0.8)
+    ax_s.set(xlabel="episodes", ylabel="success rate (training rollouts)", title="fine-tuning, over seeds")
+    ax_d.set(xlabel="episodes", ylabel="difference in success rate", title="dense - sparse, paired by seed")
+    for ax in (ax_s, ax_d):
+        if ax.has_data():
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

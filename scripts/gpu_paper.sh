@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# The paper preset on the GPU machine, in parts that fit one device call each (`run` tool, $OUT set).
+# A paper-size preset (default: train.py's, paper-k20) on the GPU machine, in parts that fit one
+# device call each (`run` tool, $OUT set).
 #   UNTIL=value-check bash scripts/gpu_paper.sh     # part 1: demos, base policies, value model
 #   bash scripts/gpu_paper.sh                       # later parts: fine-tuning and evaluation (continues)
-#   RES=runs/p WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # all of it in two calls (session 38, H200)
+#   PRESET=paper RES=runs/p WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # paper in two calls (session 38)
 #   PRESET=paper-rel RES=runs/paper-rel bash scripts/gpu_paper.sh   # another preset, another directory
 #   PRESET=paper-tuned RES=runs/paper-tuned FROM=runs/paper bash scripts/gpu_paper.sh   # paper's base
-#   PRESET=paper-k20 RES=runs/paper-k20 WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # its own base
+#   PRESET=paper-k20 RES=runs/paper-k20 WORKERS=2 BUDGET=555 bash scripts/gpu_paper.sh   # the default
 #   PRESET=paper-k20 FT_SEED=1 RES=runs/k20-ft1 FROM=runs/paper-k20 WORKERS=2 bash scripts/gpu_paper.sh
 #     # fine-tuning seed 1 from session 45's base (carry/ckpt_{bc,value}.tar, carry/stamps.tar)
 #   PPO_SCENES=D FT_SEED=2 ...: the same in D only (train.py --ppo-scenes D), half the work
@@ -25,7 +26,7 @@
 # 16 MiB a returned file may have.
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1 RFTF_JAX_CACHE=${RFTF_JAX_CACHE:-/tmp/xla}
-PRESET=${PRESET:-paper}
+PRESET=${PRESET:-paper-k20}
 RES=${RES:-results/$PRESET}
 if ls carry/paper_state.tar.part* >/dev/null 2>&1; then
   cat carry/paper_state.tar.part* | tar xf - && echo "restored $(ls $RES/stages | wc -l) stamps"

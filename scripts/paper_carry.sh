@@ -6,7 +6,8 @@
 #     bash scripts/paper_carry.sh
 # Keep CKPTS to what later steps read (carry holds 64 MiB with the 17 MB of wheels). Session 24:
 # bc, value and ppo/ABC-sparse; its D-tuned checkpoints did not come back, so those four steps run again
-# before the last evaluations. Then call the GPU with carry [".whl", "carry"].
+# before the last evaluations. Then call the GPU with carry [".whl", "carry"] and PRESET=paper (the
+# script's default preset is paper-k20).
 set -euo pipefail
 : "${CKPTS:?set CKPTS to the directory holding results/paper/<run>/<step> checkpoints}"
 tmp=$(mktemp -d)

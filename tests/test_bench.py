@@ -580,11 +580,17 @@ def test_protocol_seeds_pools_the_paired_differences_over_finetuning_seeds(tmp_p
 
     from rftf_jax import pipeline
 
-    def run(name, finetune_seed, chains, tasks, base_hash="b"):
+    def run(name, finetune_seed, chains, tasks, base_hash="b", curves=None):
         """A finished run: chains and tasks map each policy to its per-item lists (1 evaluation seed);
-        its summary's paired differences as the pipeline computes them from those lists."""
+        its summary's paired differences as the pipeline computes them from those lists; curves maps
+        a fine-tuning run to its training success per iteration (250 episodes each)."""
         root = tmp_path / name
         (root / "stages").mkdir(parents=True)
+        (root / "ppo").mkdir()
+        for ppo_run, success in (curves or {}).items():
+            rows = [{"episodes": 250 * (i + 1), "success_rate": x} for i, x in enumerate(success)]
+            lines = "".join(json.dumps(r) + "\n" for r in rows)
+            (root / "ppo" / f"{ppo_run}.metrics.jsonl").write_text(lines)
         preset = {"seed": 0, "finetune_seed": finetune_seed, "eval_seeds": [0]}
         (root / "preset.json").write_text(json.dumps(preset))
         paired = {"avg_len": pipeline._paired(chains), "single_task_D": pipeline._paired(tasks)}
@@ -607,10 +613,24 @@ def test_protocol_seeds_pools_the_paired_differences_over_finetuning_seeds(tmp_p
     # seed 1: D dense - sparse per chain [0, -1, 0], mean -1/3
     c1 = dict(zip(policies, [base, [1, 0, 2], [1, 0, 2], [1, 0, 2], [1, 1, 2]], strict=True))
     t = {p: [0, 1] for p in policies}
-    runs = [run("s0", None, c0, t), run("s1", 1, c1, t)]
-    out = tmp_path / "pooled.json"
-    assert protocol_seeds.main([*runs, "--out", str(out)]) == 0
+    # training success per iteration; ABC-dense only in seed 0, D-sparse cut short in seed 1's
+    k0 = {"D-dense": [0.5, 0.7], "D-sparse": [0.4, 0.7], "ABC-dense": [0.1, 0.2]}
+    k1 = {"D-dense": [0.6, 0.5], "D-sparse": [0.6, 0.8]}
+    runs = [run("s0", None, c0, t, curves=k0), run("s1", 1, c1, t, curves=k1)]
+    out, fig = tmp_path / "pooled.json", tmp_path / "curves.png"
+    assert protocol_seeds.main([*runs, "--out", str(out), "--figure", str(fig)]) == 0
     res = json.loads(out.read_text())
+    assert fig.stat().st_size > 0
+    curves = res["curves"]
+    assert sorted(curves) == ["ppo-D-dense", "ppo-D-dense - ppo-D-sparse", "ppo-D-sparse"]
+    dense = curves["ppo-D-dense"]
+    assert dense["episodes"] == [250, 500] and dense["seeds"] == 2
+    assert dense["mean"] == pytest.approx([0.55, 0.6])
+    # two seeds a and b: std (ddof 1) |a - b| / sqrt(2), se that / sqrt(2) = |a - b| / 2
+    assert dense["se"] == pytest.approx([0.05, 0.1])
+    # paired per seed: [0.1, 0.0] and [0.0, -0.3]
+    diff = curves["ppo-D-dense - ppo-D-sparse"]
+    assert diff["mean"] == pytest.approx([0.05, -0.15]) and diff["se"] == pytest.approx([0.05, 0.15])
     assert [r["finetune_seed"] for r in res["runs"]] == [0, 1]
     d = res["avg_len"]["ppo-D-dense - ppo-D-sparse"]
     assert d["per_seed"]["0"]["mean"] == pytest.approx(2 / 3)
@@ -626,6 +646,12 @@ def test_protocol_seeds_pools_the_paired_differences_over_finetuning_seeds(tmp_p
     assert row in capsys.readouterr().out
     alone = protocol_seeds.pool([protocol_seeds.load_run(runs[0])])  # one seed: no spread
     assert alone["avg_len"]["ppo-D-dense - ppo-D-sparse"]["se"] is None
+    alone = protocol_seeds.pool_curves([protocol_seeds.load_run(runs[0])])
+    assert alone["ppo-ABC-dense"]["se"] is None and alone["ppo-ABC-dense"]["mean"] == [0.1, 0.2]
+    cut = run("s3", 3, c1, t, curves={"D-dense": [0.6], "D-sparse": [0.6, 0.8]})
+    # another episode grid is not pooled point by point, nor its difference
+    pooled = protocol_seeds.pool_curves([protocol_seeds.load_run(r) for r in (runs[0], cut)])
+    assert list(pooled) == ["ppo-D-sparse"] and pooled["ppo-D-sparse"]["se"] == pytest.approx([0.1, 0.05])
     other_base = run("s2", 2, c1, t, base_hash="other")
     with pytest.raises(SystemExit):
         protocol_seeds.main([runs[0], other_base])

@@ -200,12 +200,15 @@ def test_presets():
 
 
 def test_train_py_offers_every_preset():
-    """train.py lists the presets without importing the pipeline (its --help stays fast)."""
+    """train.py lists the presets, and defaults to the pipeline's default, without importing the
+    pipeline (its --help stays fast)."""
     import re
 
     text = (Path(__file__).parent.parent / "train.py").read_text()
-    offered = re.search(r'"--preset",\s*default="paper",\s*choices=\(([^)]*)\)', text).group(1)
+    found = re.search(r'"--preset",\s*default="([^"]*)",[^\n]*\n\s*choices=\(([^)]*)\)', text)
+    default, offered = found.groups()
     assert sorted(x.strip().strip('"') for x in offered.split(",")) == sorted(pipeline.PRESETS)
+    assert default == pipeline.DEFAULT_PRESET and default in pipeline.PRESETS
 
 
 def test_task_setups_cover_every_startable_task():

@@ -153,6 +153,11 @@ def _paper_token() -> Preset:
         # only 0.880 ABC-val ordering accuracy; on the CPU (bench/value_sweep.py, 258 episodes,
         # docs/results.md) 150 steps at 3e-4 gave 0.931 against 0.832 at 1e-5, then a plateau.
         value=value_train.ValueTrainConfig(lr=3e-4, epochs=8, model=m),
+        # lr 3e-5, not the paper's 1e-7 (`FinetuneConfig`'s default; `--lr 1e-7` runs it): Adam moves a
+        # parameter by at most about lr a step; 1,000 episodes here are 80 steps (4 iterations x 2 epochs
+        # x 10 minibatches), so 1e-7 would move the action head by under 1e-5, where 3e-5 moved its
+        # outputs by only 0.04 of a std (session 29, docs/results.md). The paper's 1e-7 fine-tunes a
+        # pre-trained VLA for 10 hours on four A40s.
         ppo=finetune.FinetuneConfig(num_envs=250, horizon=360, lr=3e-5, minibatches=10),
         ppo_episodes=1000,
         eval_sequences=1000,

@@ -613,7 +613,7 @@ def test_protocol_seeds_pools_the_paired_differences_over_finetuning_seeds(tmp_p
     # seed 1: D dense - sparse per chain [0, -1, 0], mean -1/3
     c1 = dict(zip(policies, [base, [1, 0, 2], [1, 0, 2], [1, 0, 2], [1, 1, 2]], strict=True))
     t = {p: [0, 1] for p in policies}
-    # training success per iteration; ABC-dense only in seed 0, D-sparse cut short in seed 1's
+    # training success per iteration, 250 episodes apart; ABC-dense only in seed 0 (not pooled)
     k0 = {"D-dense": [0.5, 0.7], "D-sparse": [0.4, 0.7], "ABC-dense": [0.1, 0.2]}
     k1 = {"D-dense": [0.6, 0.5], "D-sparse": [0.6, 0.8]}
     runs = [run("s0", None, c0, t, curves=k0), run("s1", 1, c1, t, curves=k1)]

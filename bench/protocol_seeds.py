@@ -14,10 +14,10 @@ with few seeds the spread's estimate is rough, and a spread no wider than this o
 added little. The runs must share their base (the `bc` and `value` stamps' hashes) and their
 evaluation setups (the base's chain and single-task stamps), and no fine-tuning seed may come twice.
 
-The fine-tuning curves (`ppo/<run>.metrics.jsonl`) are pooled too: per run and iteration the mean
-and se over the seeds of the training rollouts' success, and of its dense - sparse difference, which
-is paired (a seed's dense and sparse runs draw the same setups every iteration). `--figure` draws
-them (`plots.seed_curves`).
+The fine-tuning curves (the summary's, from `ppo/<run>.metrics.jsonl`) are pooled too: per run and
+iteration the mean and se over the seeds of the training rollouts' success, and of its dense - sparse
+difference, which is paired (a seed's dense and sparse runs draw the same setups every iteration).
+`--figure` draws them (`plots.seed_curves`).
 """
 
 from __future__ import annotations
@@ -44,8 +44,6 @@ def load_run(root: str | Path) -> dict:
     {"mean", "se", "n"}}, "single_task_D": {...}}, "curves": {run: [metrics row per iteration]}};
     raises ValueError for a run without them.
     """
-    from rftf_jax.checkpoint import read_log
-
     root = Path(root)
     preset, summary = root / "preset.json", root / "summary.json"
     if not preset.exists():
@@ -65,10 +63,7 @@ def load_run(root: str | Path) -> dict:
         "finetune_seed": seed if s.get("finetune_seed") is None else s["finetune_seed"],
         "shared": shared,
         "paired": s["paired"],
-        "curves": {
-            f"ppo-{f.name.removesuffix('.metrics.jsonl')}": read_log(f)
-            for f in sorted((root / "ppo").glob("*.metrics.jsonl"))
-        },
+        "curves": s["finetune"]["curves"],  # the summary's copy of each ppo/<run> metrics log
     }
 
 
@@ -83,29 +78,23 @@ def pool_curves(runs: list[dict]) -> dict:
     rate's mean and se over the seeds at each iteration; and per setting with both rewards the
     paired dense - sparse difference, likewise. Returns {name: {"episodes", "mean", "se", "seeds"}},
     the differences named "<ppo-S-dense> - <ppo-S-sparse>"."""
-
-    def success(run: dict, name: str) -> tuple[list, list] | None:
-        rows = run["curves"].get(name) or []
-        return ([r["episodes"] for r in rows], [r["success_rate"] for r in rows]) if rows else None
-
-    names = sorted(set.intersection(*(set(r["curves"]) for r in runs)))
+    success = {}  # name -> [seeds, iterations], for the runs every seed has on one episode grid
     out = {}
-    for name in names:
-        got = [success(r, name) for r in runs]
-        if any(g is None for g in got) or any(g[0] != got[0][0] for g in got):
-            continue  # a seed without it, or cut at another iteration: nothing to pool point by point
-        mean, se = _over_seeds(np.array([g[1] for g in got], dtype=np.float64))
-        out[name] = {"episodes": got[0][0], "mean": mean, "se": se, "seeds": len(runs)}
-    for name in [n for n in names if n.endswith("-dense")]:
+    for name in sorted(set.intersection(*(set(r["curves"]) for r in runs))):
+        rows = [r["curves"][name] for r in runs]
+        episodes = [x["episodes"] for x in rows[0]]
+        if not episodes or any([x["episodes"] for x in rs] != episodes for rs in rows):
+            continue  # empty, or cut at another iteration in some seed: nothing to pool point by point
+        success[name] = np.array([[x["success_rate"] for x in rs] for rs in rows], dtype=np.float64)
+        out[name] = {"episodes": episodes}
+    for name in [n for n in success if n.endswith("-dense")]:
         other = name.removesuffix("-dense") + "-sparse"
-        if name in out and other in out and out[name]["episodes"] == out[other]["episodes"]:
-            diff = np.array([
-                np.subtract(success(r, name)[1], success(r, other)[1]) for r in runs
-            ])  # fmt: skip
-            mean, se = _over_seeds(diff)
-            out[f"{name} - {other}"] = {
-                "episodes": out[name]["episodes"], "mean": mean, "se": se, "seeds": len(runs)
-            }  # fmt: skip
+        if other in success and out[name]["episodes"] == out[other]["episodes"]:
+            success[f"{name} - {other}"] = success[name] - success[other]  # paired within each seed
+            out[f"{name} - {other}"] = {"episodes": out[name]["episodes"]}
+    for name, x in success.items():
+        mean, se = _over_seeds(x)
+        out[name] |= {"mean": mean, "se": se, "seeds": len(runs)}
     return out
 
 

@@ -586,15 +586,15 @@ def test_protocol_seeds_pools_the_paired_differences_over_finetuning_seeds(tmp_p
         a fine-tuning run to its training success per iteration (250 episodes each)."""
         root = tmp_path / name
         (root / "stages").mkdir(parents=True)
-        (root / "ppo").mkdir()
-        for ppo_run, success in (curves or {}).items():
-            rows = [{"episodes": 250 * (i + 1), "success_rate": x} for i, x in enumerate(success)]
-            lines = "".join(json.dumps(r) + "\n" for r in rows)
-            (root / "ppo" / f"{ppo_run}.metrics.jsonl").write_text(lines)
         preset = {"seed": 0, "finetune_seed": finetune_seed, "eval_seeds": [0]}
         (root / "preset.json").write_text(json.dumps(preset))
         paired = {"avg_len": pipeline._paired(chains), "single_task_D": pipeline._paired(tasks)}
-        (root / "summary.json").write_text(json.dumps({"finetune_seed": finetune_seed, "paired": paired}))
+        finetune = {"curves": {
+            f"ppo-{name}": [{"episodes": 250 * (i + 1), "success_rate": x} for i, x in enumerate(success)]
+            for name, success in (curves or {}).items()
+        }}  # fmt: skip
+        summary = {"finetune_seed": finetune_seed, "paired": paired, "finetune": finetune}
+        (root / "summary.json").write_text(json.dumps(summary))
 
         def stamp(step, result, h):
             (root / "stages" / f"{step}.json").write_text(json.dumps({"hash": h, "result": result}))

@@ -59,6 +59,10 @@ def main(argv: list[str] | None = None) -> int:
         "--demos-per-task", type=int, default=None,
         help="bc: only the first K successful episodes of each task (default: all; the pipeline's bc-kK)",
     )  # fmt: skip
+    parser.add_argument(
+        "--ema-decay", type=float, default=None,
+        help="bc: keep a moving average of the parameters with this decay and load the policy as it",
+    )  # fmt: skip
     parser.add_argument("--init", default=None, help="value, ppo: base policy (BC) checkpoint")
     parser.add_argument("--value", default=None, help="ppo: value-model checkpoint")
     parser.add_argument("--reward", default="dense", choices=("dense", "sparse"), help="ppo: reward")
@@ -244,6 +248,11 @@ def _bc(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         if args.demos_per_task < 1:
             parser.error(f"--demos-per-task must be at least 1, got {args.demos_per_task}")
         cfg = dataclasses.replace(cfg, demos_per_task=args.demos_per_task)
+    try:
+        if args.ema_decay is not None:
+            cfg = dataclasses.replace(cfg, ema_decay=args.ema_decay)
+    except ValueError as err:
+        parser.error(str(err))
     out = args.out or f"runs/bc/{args.env}"
     try:
         summary = bc.train_bc(cfg, args.data, out)

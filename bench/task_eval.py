@@ -29,6 +29,9 @@ def main(argv=None) -> int:
     p.add_argument("--split", default="eval", choices=("eval", "train"), help="phrasings")
     p.add_argument("--max-steps", type=int, default=360)
     p.add_argument("--sample", action="store_true", help="sampled actions (default: greedy)")
+    p.add_argument(
+        "--raw", action="store_true", help="a BC run with ema_decay: its last parameters, not the average"
+    )
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--seed", type=int, default=0, help="as the pipeline's tasks-* steps (seed + 17, + 18)")
     p.add_argument("--out", default=None)
@@ -45,7 +48,7 @@ def main(argv=None) -> int:
     try:
         scenes = layouts.parse_scenes(args.env)
         symbolic.task_mask(None if args.tasks is None else tuple(args.tasks))
-        params, mcfg = bc.load_policy(args.checkpoint)
+        params, mcfg = bc.load_policy(args.checkpoint, ema=not args.raw)
     except (ValueError, FileNotFoundError) as err:
         p.error(str(err))
     task_ids = None if args.tasks is None else [symbolic.TASK_IDS[t] for t in args.tasks]

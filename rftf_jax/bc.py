@@ -23,6 +23,7 @@ import dataclasses
 import functools
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -64,6 +65,10 @@ class BCConfig:
       CALVIN each desk has one fixed layout, so every handle's position names the scene, and a policy
       may find a handle by the others (seen on the CPU: asked for the lightbulb in D, whose switch sits
       where A's does, the policy went left to where B's and C's switch is, 0 of 8, against 5 of 8 in A).
+    ema_decay: keep an exponential moving average of the parameters (`param_ema`, after each step
+      ema <- decay * ema + (1 - decay) * params, starting from the initial parameters), and make it
+      the policy this run's checkpoints load as (`load_policy`); None keeps none. Its state lives in
+      the optimiser state, so a resumed run continues it.
     """
 
     batch: int = 256
@@ -80,12 +85,15 @@ class BCConfig:
     clip_norm: float | None = None
     gripper_lookahead: int = 3
     layout_mix: float = dataclasses.field(default=0.0, metadata={"new_field": True})
+    ema_decay: float | None = dataclasses.field(default=None, metadata={"new_field": True})
 
     def __post_init__(self):
         if self.schedule not in ("cosine", "constant"):
             raise ValueError(f"schedule must be 'cosine' or 'constant', got {self.schedule!r}")
         if not 0.0 <= self.layout_mix <= 1.0:
             raise ValueError(f"layout_mix must be a probability in [0, 1], got {self.layout_mix}")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
 
 
 # Checkpoints saved before the schedule and clipping existed were trained with neither.
@@ -131,15 +139,42 @@ def mix_layout(
     return (layout + delta).astype(layout.dtype)
 
 
+class EmaState(NamedTuple):
+    """`param_ema`'s state: `ema`, the moving average (a pytree like the parameters)."""
+
+    ema: Any
+
+
+def param_ema(decay: float) -> optax.GradientTransformation:
+    """An exponential moving average of the parameters, kept in the optimiser state and passing the
+    updates through unchanged; the last link of a chain, so that it averages the parameters each step
+    ends at (`optax.incremental_update`). It starts from the initial parameters, so it needs no bias
+    correction."""
+
+    def init(params):
+        return EmaState(jax.tree.map(jnp.array, params))  # a copy: the BC steps donate both
+
+    def update(updates, state, params=None):
+        if params is None:
+            raise ValueError("param_ema needs the parameters (pass them to update)")
+        new = optax.apply_updates(params, updates)
+        return updates, EmaState(optax.incremental_update(new, state.ema, 1.0 - decay))
+
+    return optax.GradientTransformation(init, update)
+
+
 def make_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
-    """AdamW at `cfg.lr` with `cfg.schedule`, after clipping the gradient's global norm."""
+    """AdamW at `cfg.lr` with `cfg.schedule`, after clipping the gradient's global norm, and then
+    `param_ema` when `cfg.ema_decay` is set (its state is then the chain's last)."""
     lr = cfg.lr
     if cfg.schedule == "cosine":
         warmup = min(cfg.warmup, cfg.steps // 10)
         decay = max(cfg.steps, warmup + 1)
         lr = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, warmup, decay, end_value=cfg.lr * 0.01)
     tx = optax.adamw(lr, weight_decay=cfg.weight_decay)
-    return tx if cfg.clip_norm is None else optax.chain(optax.clip_by_global_norm(cfg.clip_norm), tx)
+    if cfg.clip_norm is not None:
+        tx = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), tx)
+    return tx if cfg.ema_decay is None else optax.chain(tx, param_ema(cfg.ema_decay))
 
 
 def policy_inputs(batch: dict, table: jax.Array) -> models.PolicyInput:
@@ -303,9 +338,10 @@ def train_bc(cfg: BCConfig, data_path, out_dir, progress: bool = True, chunk: in
     }
 
 
-def load_policy(directory, step: int | None = None) -> tuple[dict, models.ModelConfig]:
+def load_policy(directory, step: int | None = None, ema: bool = True) -> tuple[dict, models.ModelConfig]:
     """(params, model config) of a policy checkpoint: behaviour cloning (`--stage bc`) or RFTF
-    fine-tuning (`--stage ppo`); clear errors for a missing or foreign directory."""
+    fine-tuning (`--stage ppo`); clear errors for a missing or foreign directory. A BC run with
+    `ema_decay` loads as its moving average; `ema=False` gives its last step's parameters instead."""
     saved = checkpoint.load_config(directory)
     if saved.get("stage") not in ("bc", "ppo"):
         raise ValueError(f"{directory} is not a policy checkpoint (stage {saved.get('stage')!r})")
@@ -327,7 +363,10 @@ def load_policy(directory, step: int | None = None) -> tuple[dict, models.ModelC
     cfg = BCConfig(**{k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(BCConfig)}
                       and k != "model"}, model=mcfg)  # fmt: skip
     target = jax.eval_shape(lambda: initial_state(cfg, jax.random.PRNGKey(0)))  # shapes only: no init run
-    return checkpoint.restore(directory, target, step=step).params, mcfg
+    state = checkpoint.restore(directory, target, step=step)
+    if ema and cfg.ema_decay is not None:
+        return state.opt_state[-1].ema, mcfg
+    return state.params, mcfg
 
 
 def greedy_policy(params: dict, mcfg: models.ModelConfig):

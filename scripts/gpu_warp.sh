@@ -4,13 +4,13 @@
 # after `bash ../shared/device/fetch-wheels.sh` made .whl/:
 #   bash scripts/gpu_warp.sh pack
 # packs the installed warp (without warp-clang.so, Warp's CPU compiler, and its tests and examples:
-# 82.5 MB of xz for 1.18.0) and splits it so that part A (.wpc/) travels with .whl and the tree, part B
-# (.wpd/) with the tree. The split is computed from the tree's size: session 8's fixed 40.9 MB part A
-# no longer fit beside session 40's 13.5 MB tree and 17.8 MB of wheels (72.2 MB of the 67.1 MB).
+# 82.5 MB of xz for 1.18.0) and splits it so that part A (.wpc/) travels with .whl and the tree and
+# each later part (.wpd/, .wpe/, ...) with the tree alone. The split is computed from the tree's size:
+# two parts fitted until the tree passed about 15 MB (18.2 MB in session 48: three parts).
 # Call 1 (carry .whl .wpc): the usual wheel install into /tmp/site, then `bash scripts/gpu_warp.sh stash`;
-# call 2 on the same warm machine (carry .wpd; the wheels are still in /tmp/site): `export
-# PYTHONPATH=/tmp/site:$PWD; source scripts/gpu_warp.sh`. The machine is let go after 30 s idle, so
-# call 2 must follow at once. Parts are found under any .wp?/ folder.
+# each next call on the same warm machine carries the next part and stashes it too; the last one, with
+# all parts stashed, `export PYTHONPATH=/tmp/site:$PWD; source scripts/gpu_warp.sh` installs. The
+# machine is let go after 30 s idle, so the calls must follow at once. Parts are found under any .wp?/.
 if [ "${1:-}" = pack ]; then
   set -e
   sp=$(python -c "import os, warp; print(os.path.dirname(os.path.dirname(warp.__file__)))")
@@ -21,12 +21,16 @@ if [ "${1:-}" = pack ]; then
   tree=$(git ls-files -z --cached --others --exclude-standard | du -cb --files0-from=- | tail -n 1 | cut -f1)
   whl=$(du -cb .whl/*.whl | tail -n 1 | cut -f1)
   total=$(stat -c %s /tmp/warp.tar.xz)
-  a=$((limit - margin - tree - whl))
-  b=$((total - a))
-  echo "tree $tree, wheels $whl, warp $total bytes: part A $a, part B $b"
-  [ $((b + tree + margin)) -le $limit ] || { echo "part B does not fit one call: a third part is needed"; exit 1; }
-  rm -rf .wpc .wpd && mkdir -p .wpc .wpd
-  head -c "$a" /tmp/warp.tar.xz >.wpc/part.aa && tail -c +$((a + 1)) /tmp/warp.tar.xz >.wpd/part.ab
+  first=$((limit - margin - tree - whl)) rest=$((limit - margin - tree))
+  [ "$first" -gt 0 ] || { echo "the tree and wheels leave no room for warp in one call"; exit 1; }
+  rm -rf .wp[c-g] && sent=0 i=0 dirs=(.wpc .wpd .wpe .wpf .wpg) names=(aa ab ac ad ae)
+  while [ "$sent" -lt "$total" ] && [ $i -lt ${#dirs[@]} ]; do
+    size=$rest && [ $i -eq 0 ] && size=$first
+    mkdir -p "${dirs[$i]}" && tail -c +$((sent + 1)) /tmp/warp.tar.xz | head -c "$size" >"${dirs[$i]}/part.${names[$i]}"
+    sent=$((sent + $(stat -c %s "${dirs[$i]}/part.${names[$i]}"))) i=$((i + 1))
+  done
+  [ "$sent" -eq "$total" ] || { echo "more than ${#dirs[@]} parts needed"; exit 1; }
+  echo "tree $tree, wheels $whl, warp $total bytes in $i parts:"; du -b .wp?/part.*
   exit 0
 fi
 if [ "${1:-}" = stash ]; then
@@ -35,6 +39,6 @@ if [ "${1:-}" = stash ]; then
 fi
 if [ ! -d /tmp/site/warp ]; then
   mkdir -p /tmp/wp && cp .wp?/part.* /tmp/wp/ 2>/dev/null
-  cat /tmp/wp/part.* | xz -d | tar xf - -C /tmp/site || echo "warp install failed (both parts there?)"
+  cat /tmp/wp/part.* | xz -d | tar xf - -C /tmp/site || echo "warp install failed (every part there?)"
 fi
 python -c "import warp; warp.init(); print('warp', warp.__version__, warp.get_cuda_device_count(), 'cuda devices')"

@@ -266,3 +266,43 @@ def test_loading_a_checkpoint_compiles_nothing(dataset, tmp_path):
                           timeout=300, env=env)  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split()[-2:] == ["lowered", "0"], done.stdout
+
+
+def test_the_moving_average_follows_the_steps_resumes_and_loads(dataset, tmp_path):
+    """`ema_decay`: the average kept in the optimiser state is decay-weighted over the parameters each
+    step ends at (recomputed here from one step at a time), survives a resume, and is what the run's
+    checkpoint loads as; `ema=False` gives the last step's parameters, those of a run without it."""
+    cfg = dataclasses.replace(CFG, steps=6, save_every=3, ema_decay=0.6)
+    tx = bc.make_optimizer(cfg)
+    table = jax.numpy.asarray(instructions.embedding_table())
+    step = bc.make_train_step(cfg, tx, table)
+    sampler = data.ChunkSampler(  # as train_bc draws its batches
+        data.Dataset.open(dataset), "train", 1, batch_size=cfg.batch, gripper_lookahead=cfg.gripper_lookahead
+    )
+    params = models.init_policy(jax.random.PRNGKey(cfg.seed), cfg.model)
+    opt = tx.init(params)
+    want = params
+    for i in range(cfg.steps):
+        sampler.reseed(cfg.seed, i)
+        params, opt, _ = step(params, opt, sampler.sample())
+        want = jax.tree.map(lambda e, p: 0.6 * e + 0.4 * p, want, params)
+    for x, y in zip(jax.tree.leaves(opt[-1].ema), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+    bc.train_bc(dataclasses.replace(cfg, steps=3), dataset, tmp_path / "a", progress=False, chunk=1)
+    bc.train_bc(cfg, dataset, tmp_path / "a", progress=False, chunk=1)  # resumed from step 3
+    bc.train_bc(dataclasses.replace(cfg, ema_decay=None), dataset, tmp_path / "b", progress=False)
+    average, _ = bc.load_policy(tmp_path / "a")
+    last, _ = bc.load_policy(tmp_path / "a", ema=False)
+    plain, _ = bc.load_policy(tmp_path / "b")
+    assert bc.load_policy(tmp_path / "b", ema=False)[0]["action"].keys() == plain["action"].keys()
+    for a, w, p, q in zip(*map(jax.tree.leaves, (average, want, plain, last)), strict=True):
+        np.testing.assert_allclose(a, w, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(q, p, rtol=1e-4, atol=1e-5)  # the average leaves the steps alone
+    pairs = zip(jax.tree.leaves(average), jax.tree.leaves(last), strict=True)
+    moved = max(float(np.abs(a - q).max()) for a, q in pairs)
+    assert moved > 1e-4
+    with pytest.raises(ValueError, match="ema_decay"):
+        bc.train_bc(dataclasses.replace(cfg, steps=9, ema_decay=0.5), dataset, tmp_path / "a", progress=False)
+    with pytest.raises(ValueError, match="ema_decay"):
+        bc.BCConfig(ema_decay=1.0)

@@ -48,6 +48,10 @@ def main(argv=None) -> int:
     p.add_argument("--no-joints", action="store_true", help="models.ModelConfig(joint_angles=False)")
     p.add_argument("--handle-tokens", action="store_true", help="models.ModelConfig(handle_tokens=True)")
     p.add_argument("--layout-mix", type=float, default=0.0, help="bc.BCConfig.layout_mix (probability)")
+    p.add_argument(
+        "--ema-decay", type=float, default=None,
+        help="bc.BCConfig.ema_decay: also score the last parameters beside the average (closed_loop_raw)",
+    )  # fmt: skip
     p.add_argument("--impl", default=None, choices=("jax", "warp"))
     p.add_argument("--seed", type=int, default=0, help="demonstrations (and BC unless --bc-seed)")
     p.add_argument("--bc-seed", type=int, default=None, help="BC's init and batches, and the evaluation")
@@ -106,29 +110,36 @@ def main(argv=None) -> int:
     clip = None if args.clip_norm.lower() == "none" else float(args.clip_norm)
     bcfg = bc.BCConfig(batch=256, lr=args.lr, steps=args.steps, save_every=args.steps, seed=bc_seed,
                        model=mcfg, mean_weight=weight, schedule=args.schedule, clip_norm=clip,
-                       gripper_lookahead=args.gripper_lookahead, layout_mix=args.layout_mix)  # fmt: skip
+                       gripper_lookahead=args.gripper_lookahead, layout_mix=args.layout_mix,
+                       ema_decay=args.ema_decay)  # fmt: skip
     obs = ("abs" if args.absolute_obs else "rel") + ("_noxy" if args.no_absolute_xy else "")
     obs += ("_nojoints" if args.no_joints else "") + ("_handles" if args.handle_tokens else "")
     opt = f"{args.schedule}_clip{args.clip_norm}"
     opt += f"_ga{args.gripper_lookahead}" if args.gripper_lookahead else ""
     opt += f"_mix{args.layout_mix:g}" if args.layout_mix else ""
+    opt += f"_ema{args.ema_decay:g}" if args.ema_decay else ""
     ckpt = out / f"bc_{obs}_{opt}_lr{args.lr:g}_w{args.mean_weight}_s{args.steps}_seed{bc_seed}_{path.name}"
     bc_info = bc.train_bc(bcfg, path, ckpt)
-    params, _ = bc.load_policy(ckpt)
     run = evaluate.make_chain_evaluator(
         env, lambda prm: bc.greedy_policy(prm, mcfg), args.eval_horizon or args.horizon
     )
     task_ids = None if tasks is None else [symbolic.TASK_IDS[t] for t in tasks]
-    closed_loop = {}
-    for split in ("train", "eval"):
-        setups = evaluate.task_setups(
-            jax.random.PRNGKey(bc_seed + 5), args.eval_episodes,
-            [PlaytableEnv.scene_id(s) for s in eval_scenes], task_ids, split=split,
-        )  # fmt: skip
-        closed_loop[split] = evaluate.single_task_success(
-            run, params, jax.random.PRNGKey(bc_seed + 6), setups
-        )
-        del closed_loop[split]["success"]
+
+    def closed_loop_of(params) -> dict:
+        """Success per phrasing split on the same setups and keys (paired across parameters)."""
+        scores = {}
+        for split in ("train", "eval"):
+            setups = evaluate.task_setups(
+                jax.random.PRNGKey(bc_seed + 5), args.eval_episodes,
+                [PlaytableEnv.scene_id(s) for s in eval_scenes], task_ids, split=split,
+            )  # fmt: skip
+            scores[split] = evaluate.single_task_success(run, params, jax.random.PRNGKey(bc_seed + 6), setups)
+        return scores
+
+    closed_loop = closed_loop_of(bc.load_policy(ckpt)[0])
+    extra = {}
+    if args.ema_decay:
+        extra["closed_loop_raw"] = closed_loop_of(bc.load_policy(ckpt, ema=False)[0])
     result = {
         "benchmark": "bc_check",
         "meta": benchlib.meta(),
@@ -136,6 +147,7 @@ def main(argv=None) -> int:
         "demos": demo_info or {"reused": str(path)},
         "bc": bc_info,
         "closed_loop": closed_loop,
+        **extra,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
     benchlib.write_json(out / "bc_check.json", result)
@@ -143,6 +155,9 @@ def main(argv=None) -> int:
     for t in closed_loop["train"]["per_task"]:
         tr, ev = (closed_loop[s]["per_task"][t] for s in ("train", "eval"))
         print(f"| {t} | {tr:.2f} | {ev:.2f} |")
+    if extra:
+        raw = extra["closed_loop_raw"]
+        print("the last parameters:", {s: round(raw[s]["mean_task_success"], 3) for s in raw})
     print(f"bc: {bc_info['metrics']}; wall {result['wall_s']} s")
     return 0
 

@@ -110,18 +110,20 @@ def test_a_worker_that_stops_is_reported_and_a_stale_stamp_is_not_taken(tmp_path
 
 
 def test_a_field_added_later_keeps_old_stamps_valid_at_its_default():
-    """`BCConfig.layout_mix` (and `FinetuneConfig.kl_estimator`) came after runs were stamped: at its
-    default the step's hash is the one it had without the field; set, the config (so the hash)
-    differs."""
+    """`BCConfig.layout_mix` and `ema_decay` (and `FinetuneConfig.kl_estimator`) came after runs were
+    stamped: at their defaults the step's hash is the one it had without them; set, the config (so
+    the hash) differs."""
     from rftf_jax import bc
 
     cfg = pipeline.get_preset("tiny").bc
-    old = {k: v for k, v in pipeline._jsonable(dataclasses.asdict(cfg)).items() if k != "layout_mix"}
+    added = ("layout_mix", "ema_decay")
+    old = {k: v for k, v in pipeline._jsonable(dataclasses.asdict(cfg)).items() if k not in added}
     assert pipeline._jsonable(cfg) == old
     assert pipeline._digest(cfg) == pipeline._digest(old)
-    mixed = dataclasses.replace(cfg, layout_mix=0.5)
-    assert pipeline._jsonable(mixed)["layout_mix"] == 0.5
-    assert pipeline._digest(mixed) != pipeline._digest(cfg)
+    for field, value in zip(added, (0.5, 0.999), strict=True):
+        changed = dataclasses.replace(cfg, **{field: value})
+        assert pipeline._jsonable(changed)[field] == value
+        assert pipeline._digest(changed) != pipeline._digest(cfg)
     assert isinstance(cfg, bc.BCConfig)
     # the same for FinetuneConfig.kl_estimator (session 30): the ppo steps' stamps stay valid
     ppo_cfg = pipeline.get_preset("paper").ppo

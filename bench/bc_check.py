@@ -125,16 +125,21 @@ def main(argv=None) -> int:
     )
     task_ids = None if tasks is None else [symbolic.TASK_IDS[t] for t in tasks]
 
+    setups = {
+        split: evaluate.task_setups(
+            jax.random.PRNGKey(bc_seed + 5),
+            args.eval_episodes,
+            [PlaytableEnv.scene_id(s) for s in eval_scenes],
+            task_ids,
+            split=split,
+        )
+        for split in ("train", "eval")
+    }
+
     def closed_loop_of(params) -> dict:
         """Success per phrasing split on the same setups and keys (paired across parameters)."""
-        scores = {}
-        for split in ("train", "eval"):
-            setups = evaluate.task_setups(
-                jax.random.PRNGKey(bc_seed + 5), args.eval_episodes,
-                [PlaytableEnv.scene_id(s) for s in eval_scenes], task_ids, split=split,
-            )  # fmt: skip
-            scores[split] = evaluate.single_task_success(run, params, jax.random.PRNGKey(bc_seed + 6), setups)
-        return scores
+        key = jax.random.PRNGKey(bc_seed + 6)
+        return {split: evaluate.single_task_success(run, params, key, su) for split, su in setups.items()}
 
     closed_loop = closed_loop_of(bc.load_policy(ckpt)[0])
     extra = {}

@@ -119,7 +119,7 @@ def test_bc_stage_trains_on_a_demonstration_budget(tmp_path, capsys):
     with pytest.raises(SystemExit):
         train.main([*argv, "--demos-per-task", "2"])
     assert "demos_per_task" in capsys.readouterr().err
-    argv[-3] = str(tmp_path / "ema")
+    argv[argv.index("--out") + 1] = str(tmp_path / "ema")
     assert train.main([*argv, "--ema-decay", "0.9"]) == 0
     assert checkpoint.load_config(tmp_path / "ema")["ema_decay"] == 0.9
     with pytest.raises(SystemExit):

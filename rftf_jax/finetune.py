@@ -6,8 +6,10 @@ env; roll the stochastic policy out (`rollout.episode`, `lax.scan`, up to `horiz
 success); score every visited state with the value model; normalise values per episode, shape rewards
 and take RFTF advantages (`rewards.episode_advantages`, a reverse `lax.scan`); then PPO epochs over
 shuffled minibatches with loss = clipped surrogate + kl_coef * KL to the frozen base policy. Only the
-action tokens and head learn: gradients of the other groups are zeroed by the optimiser
-(`models.freeze_optimizer`). The Python loop outside only logs, adapts kl_coef and checkpoints.
+action tokens and head learn: the loss is differentiated with respect to them alone, on the
+frozen groups' context computed once per iteration (`models.Context`), and the optimiser zeroes
+any update of the other groups as a second guard (`models.freeze_optimizer`). The Python loop
+outside only logs, adapts kl_coef and checkpoints.
 
 With a `mesh` (`rftf_jax.parallel`), the same iteration runs data-parallel: each device steps its
 slice of the envs, the per-step arrays and minibatches are split over the devices, parameters are
@@ -201,18 +203,26 @@ def make_train_iteration(
         x_all = shard(models.PolicyInput.flatten_frames(table[phrasing], *obs_act))
         actions = shard(eps.actions.reshape(n_steps, -1))
 
-        def logp_of(params, x, a):
-            mean, log_std, logit = models.policy_apply(params, x, mcfg)
-            return distributions.action_log_prob(mean, log_std, logit, a)
+        # Only the action group learns, and the base policy shares the frozen encoders and backbone,
+        # so one context pass serves the old and the base log-probabilities and every minibatch, and
+        # a minibatch differentiates the action tokens' path alone (`models.Context`).
+        frozen = {k: v for k, v in state.params.items() if k != "action"}
+        with jax.named_scope("context"):
+            ctx_all = shard(jax.lax.stop_gradient(models.encode_context(state.params, x_all, mcfg)))
 
-        logp_old = jax.lax.stop_gradient(logp_of(state.params, x_all, actions))
-        logp_ref = jax.lax.stop_gradient(logp_of(state.ref_params, x_all, actions))
+        def logp_of(action_params, ctx, a):
+            out = models.action_head_apply({**frozen, "action": action_params}, ctx, mcfg)
+            return distributions.action_log_prob(*out, a)
+
+        logp_old = jax.lax.stop_gradient(logp_of(state.params["action"], ctx_all, actions))
+        logp_ref = jax.lax.stop_gradient(logp_of(state.ref_params["action"], ctx_all, actions))
         flat_adv, flat_valid = shard((adv_used.reshape(n_steps), act_valid.reshape(n_steps)))
         tx = make_optimizer(cfg, state.params, lr)
+        zero_frozen = jax.tree.map(jnp.zeros_like, frozen)  # the optimiser takes the whole tree
 
-        def loss_fn(params, mb):
-            x, a, lo, lr_, ad, m = mb
-            logp = logp_of(params, x, a)
+        def loss_fn(action_params, mb):
+            ctx, a, lo, lr_, ad, m = mb
+            logp = logp_of(action_params, ctx, a)
             surr, sm = ppo.clipped_surrogate(logp, lo, ad, m, cfg.clip_eps)
             kl = ppo.kl_to_reference(logp, lr_, m, cfg.kl_estimator)
             return surr + state.kl_coef * kl, (kl, sm.clip_fraction)
@@ -224,10 +234,11 @@ def make_train_iteration(
             def minibatch(c, ix):
                 params, opt_state = c
                 take = lambda t: jax.tree.map(lambda y: y[ix], t)
-                mb = (take(x_all), actions[ix], logp_old[ix], logp_ref[ix], flat_adv[ix], flat_valid[ix])
+                mb = (take(ctx_all), actions[ix], logp_old[ix], logp_ref[ix], flat_adv[ix], flat_valid[ix])
                 mb = shard(mb)  # each device differentiates its part; XLA all-reduces the gradient
-                (loss, (kl, clip)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
-                updates, opt_state = tx.update(grads, opt_state, params)
+                grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+                (loss, (kl, clip)), g_action = grad_fn(params["action"], mb)
+                updates, opt_state = tx.update({**zero_frozen, "action": g_action}, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), (loss, kl, clip)
 
             return jax.lax.scan(minibatch, (params, opt_state), perm)

@@ -314,6 +314,10 @@ class Backbone(nn.Module):
     """(context [B, N, D], queries [B, Q, D]) -> query features [B, Q, D] (after a final LayerNorm).
 
     Context tokens attend to context tokens only; queries attend to everything.
+
+    This module defines the backbone's parameters and is the reference for its output; the apply
+    functions run the same layers split at the mask (`encode_context`, then `query_features`),
+    which skips the work whose result no query reads and lets fine-tuning reuse the context.
     """
 
     cfg: ModelConfig
@@ -371,10 +375,80 @@ def _query_tokens(key: Array, num: int, width: int) -> Array:
     return 0.02 * jax.random.normal(key, (num, width), jnp.float32)
 
 
+@struct.dataclass
+class Context:
+    """What query tokens read of a batch of inputs: each layer's attention keys and values of the
+    context tokens, keys and values [B, L, N, heads, width // heads] (L = num_layers, N = 1 + T H
+    context tokens). It depends on the encoders and the backbone only, so while those are frozen a
+    batch's context serves any action (or value) tokens and heads: fine-tuning computes it once per
+    iteration for the policy, the base policy and every PPO minibatch (`encode_context`)."""
+
+    keys: Array
+    values: Array
+
+
+def _layer_norm(p: Params, x: Array) -> Array:
+    return nn.LayerNorm().apply({"params": p}, x)
+
+
+def _heads(p: Params, x: Array) -> Array:
+    """[..., D] -> [..., heads, head_dim]: a query, key or value projection of
+    `nn.MultiHeadDotProductAttention`."""
+    return jnp.einsum("...d,dhk->...hk", x, p["kernel"]) + p["bias"]
+
+
+def _attention_out(attn: Params, q_in: Array, keys: Array, values: Array) -> Array:
+    """x [B, S, D] attending to keys, values [B, K, heads, head_dim] -> [B, S, D] (before the residual)."""
+    out = nn.dot_product_attention(_heads(attn["query"], q_in), keys, values)
+    return jnp.einsum("...hk,hkd->...d", out, attn["out"]["kernel"]) + attn["out"]["bias"]
+
+
+def _mlp_residual(p: Params, x: Array) -> Array:
+    y = _layer_norm(p["ln_mlp"], x)
+    y = nn.gelu(y @ p["mlp_in"]["kernel"] + p["mlp_in"]["bias"])
+    return x + y @ p["mlp_out"]["kernel"] + p["mlp_out"]["bias"]
+
+
+def encode_context(params: Params, x: PolicyInput, cfg: ModelConfig = ModelConfig()) -> Context:
+    """The encoders and the backbone on the context tokens alone (needs "encoders", "backbone").
+
+    `Backbone` with its mask, split in two: context tokens attend only to each other, so their
+    path through the layers is the same whatever queries follow, and a query needs of it only each
+    layer's keys and values (`query_features`). The last layer's MLP on the context is never read.
+    """
+    x.check()
+    check_params(params, cfg, x.history)
+    h = Encoders(cfg).apply({"params": params["encoders"]}, x)  # [B, N, D]
+    keys, values = [], []
+    for i in range(cfg.num_layers):
+        p = params["backbone"][f"block_{i}"]
+        y = _layer_norm(p["ln_attn"], h)
+        k, v = _heads(p["attn"]["key"], y), _heads(p["attn"]["value"], y)
+        keys.append(k)
+        values.append(v)
+        if i + 1 < cfg.num_layers:
+            h = _mlp_residual(p, h + _attention_out(p["attn"], y, k, v))
+    return Context(jnp.stack(keys, axis=1), jnp.stack(values, axis=1))
+
+
+def query_features(backbone: Params, ctx: Context, queries: Array, cfg: ModelConfig = ModelConfig()) -> Array:
+    """Query tokens [Q, D] through the backbone's layers, each attending to the batch's context
+    (`encode_context`) and to the queries -> features [B, Q, D] (after the final LayerNorm), as
+    `Backbone` computes them. Only the Q query rows are computed, and without a gradient path into
+    the context when `ctx` is held fixed: PPO's minibatch differentiates Q = 2 tokens, not 2 + N."""
+    b = ctx.keys.shape[0]
+    xq = jnp.broadcast_to(queries[None], (b, *queries.shape))
+    for i in range(cfg.num_layers):
+        p = backbone[f"block_{i}"]
+        y = _layer_norm(p["ln_attn"], xq)
+        keys = jnp.concatenate([ctx.keys[:, i], _heads(p["attn"]["key"], y)], axis=1)
+        values = jnp.concatenate([ctx.values[:, i], _heads(p["attn"]["value"], y)], axis=1)
+        xq = _mlp_residual(p, xq + _attention_out(p["attn"], y, keys, values))
+    return _layer_norm(backbone["ln_final"], xq)
+
+
 def _features(params: Params, x: PolicyInput, queries: Array, cfg: ModelConfig) -> Array:
-    context = Encoders(cfg).apply({"params": params["encoders"]}, x)
-    q = jnp.broadcast_to(queries[None], (x.batch_size, *queries.shape))
-    return Backbone(cfg).apply({"params": params["backbone"]}, context, q)
+    return query_features(params["backbone"], encode_context(params, x, cfg), queries, cfg)
 
 
 def init_policy(key: Array, cfg: ModelConfig = ModelConfig()) -> Params:
@@ -436,16 +510,20 @@ def policy_apply(
       (mean [B, 6] in [-1, 1], log_std [B, 6] in [log_std_min, log_std_max], gripper_logit [B]);
       feed to `distributions.action_log_prob` / `sample_action` / `deterministic_action`.
     """
-    x.check()
-    check_params(params, cfg, x.history)
-    feats = _features(params, x, params["action"]["tokens"], cfg)
+    return action_head_apply(params, encode_context(params, x, cfg), cfg)
+
+
+def action_head_apply(
+    params: Params, ctx: Context, cfg: ModelConfig = ModelConfig()
+) -> tuple[Array, Array, Array]:
+    """`policy_apply` on a batch's context (`encode_context`; needs "backbone", "action"): the
+    same outputs, without running the encoders and the context again."""
+    feats = query_features(params["backbone"], ctx, params["action"]["tokens"], cfg)
     return ActionHead(cfg).apply({"params": params["action"]["head"]}, feats)
 
 
 def value_apply(params: Params, x: PolicyInput, cfg: ModelConfig = ModelConfig()) -> Array:
     """Value scores [B] (needs "encoders", "backbone", "value")."""
-    x.check()
-    check_params(params, cfg, x.history)
     feats = _features(params, x, params["value"]["tokens"], cfg)
     return ValueHead(cfg).apply({"params": params["value"]["head"]}, feats)
 

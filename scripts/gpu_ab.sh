@@ -5,6 +5,8 @@
 #   rm -rf oldcode && mkdir oldcode && git archive REV rftf_jax bench scenes | tar xf - -C oldcode
 # (1.2 MB, untracked: it travels with the tree). On the machine, after the wheel install:
 #   JOBS="budget:new budget:old eval:new eval:old" LIMIT=135 bash scripts/gpu_ab.sh
+# A job "overhead:new" is bench/pipeline.py's iteration against physics at the fine-tuning horizon
+# (WHAT=physics,iteration SWEEP=1024,2048 T=360 REPS=2; every program compiled at once, then timed alone).
 # A job "eval:new:ckpt" starts from the checkpoint $CKPT (default /tmp/random_policy, which the script
 # writes with bench/random_policy.py when it is missing: a random paper policy) instead of initialising
 # parameters in the timed process, as eval.py and train.py's evaluations do.
@@ -30,7 +32,9 @@ for job in ${JOBS:-budget:new budget:old eval:new eval:old}; do
   case $what in
     budget) cmd=("$dir/bench/finetune_budget.py" --episodes 1000 --num-envs 1000 --horizon 360) ;;
     eval) cmd=("$dir/bench/eval_chains.py" --num-sequences 1000 --max-steps 360) ;;
-    *) echo "unknown job $job (budget:new, eval:old, ...)"; continue ;;
+    overhead) cmd=("$dir/bench/pipeline.py" --what "${WHAT:-physics,iteration}" --sweep "${SWEEP:-1024,2048}"
+      --horizon "${T:-360}" --max-minibatch 9000 --reps "${REPS:-2}" --parallel-compile --deadline $((L - 60))) ;;
+    *) echo "unknown job $job (budget:new, eval:old, overhead:new, ...)"; continue ;;
   esac
   t0=$SECONDS
   PYTHONPATH=$pp timeout "$L" python "${cmd[@]}" "${extra[@]}" --out "$OUT/$tag.json" >"$OUT/$tag.log" 2>&1

@@ -97,6 +97,65 @@ def test_value_from_policy_copies_encoders_and_backbone(policy, value, batch):
         np.testing.assert_array_equal(x, y)
 
 
+def _perturbed(params, key, scale=0.3):
+    """params moved off their initialisation (small query tokens and heads hide mistakes)."""
+    leaves, treedef = jax.tree.flatten(params)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree.unflatten(
+        treedef, [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
+    )
+
+
+@pytest.mark.parametrize(
+    "cfg", [CFG, models.ModelConfig.tiny(num_layers=3, handle_tokens=True)], ids=["h2", "l3"]
+)
+def test_the_split_backbone_matches_the_masked_one(cfg):
+    params = _perturbed(models.init_policy(jax.random.PRNGKey(3), cfg), jax.random.PRNGKey(4))
+    x = _random_input(jax.random.PRNGKey(5), cfg)
+    queries = params["action"]["tokens"]
+    context = models.Encoders(cfg).apply({"params": params["encoders"]}, x)
+    q = jnp.broadcast_to(queries[None], (B, *queries.shape))
+    want = models.Backbone(cfg).apply({"params": params["backbone"]}, context, q)
+    ctx = models.encode_context(params, x, cfg)
+    n = 1 + cfg.tokens_per_frame * cfg.history
+    head_dim = cfg.width // cfg.num_heads
+    assert ctx.keys.shape == ctx.values.shape == (B, cfg.num_layers, n, cfg.num_heads, head_dim)
+    got = models.query_features(params["backbone"], ctx, queries, cfg)
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+    # A query token moved changes only its own path: another token set on the same context.
+    other = queries[::-1] * 2.0
+    q2 = jnp.broadcast_to(other[None], (B, *other.shape))
+    want2 = models.Backbone(cfg).apply({"params": params["backbone"]}, context, q2)
+    np.testing.assert_allclose(
+        models.query_features(params["backbone"], ctx, other, cfg), want2, atol=1e-5, rtol=1e-5
+    )
+    for got_out, want_out in zip(
+        models.action_head_apply(params, ctx, cfg), models.policy_apply(params, x, cfg), strict=True
+    ):
+        np.testing.assert_allclose(got_out, want_out, atol=1e-5, rtol=1e-5)
+
+
+def test_the_action_gradient_on_a_fixed_context_is_the_full_gradients_action_part(batch):
+    params = _perturbed(models.init_policy(jax.random.PRNGKey(6), CFG), jax.random.PRNGKey(7))
+    action = jnp.concatenate([jnp.full((B, 6), 0.3), jnp.ones((B, 1))], axis=1)
+
+    def full_loss(p):
+        return -dist.action_log_prob(*models.policy_apply(p, batch, CFG), action).mean()
+
+    ctx = models.encode_context(params, batch, CFG)
+    frozen = {k: v for k, v in params.items() if k != "action"}
+
+    def action_loss(a):
+        return -dist.action_log_prob(
+            *models.action_head_apply({**frozen, "action": a}, ctx, CFG), action
+        ).mean()
+
+    want = jax.grad(full_loss)(params)["action"]
+    got = jax.grad(action_loss)(params["action"])
+    assert max(float(jnp.abs(w).max()) for w in jax.tree.leaves(want)) > 1e-3  # not a trivial zero
+    jax.tree.map(lambda g, w: np.testing.assert_allclose(g, w, atol=1e-5, rtol=1e-4), got, want)
+
+
 def test_trainable_mask_selects_only_action(policy):
     mask = models.trainable_mask(policy)
     assert jax.tree.structure(mask) == jax.tree.structure(policy)

@@ -331,6 +331,22 @@ def test_eager_compile_counts_each_ways_programs(tmp_path):
     assert all(r["shapes"] == 3 and r["ms_each"] >= 0 for r in rows.values())
 
 
+def test_ppo_minibatch_times_both_gradients_and_checks_they_agree(tmp_path):
+    """bench/ppo_minibatch.py at the tiny model: a row per program, and the action group's gradient
+    on the fixed context is the full gradient's action part."""
+    import subprocess
+
+    out = tmp_path / "mb.json"
+    argv = ["--tiny", "--batch", "8", "--reps", "1", "--out", str(out)]
+    done = subprocess.run([sys.executable, str(BENCH / "ppo_minibatch.py"), *argv],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert [r["program"] for r in result["rows"]] == ["full", "action", "context"]
+    assert all(r["batch"] == 8 and r["best_s"] > 0 for r in result["rows"])
+    assert result["max_abs_grad_diff"] < 1e-4
+
+
 def test_expert_chains_reports_every_failure(tmp_path):
     """bench/expert_chains.py at 2 chains x 3 steps a subtask: nothing can succeed that fast, so each
     chain fails its first subtask, and each failure is reported with the state it failed in."""

@@ -85,9 +85,10 @@ class FinetuneConfig:
 @struct.dataclass
 class FinetuneState:
     """Attributes:
-    params: the policy being fine-tuned; ref_params: the frozen base policy; value_params: the value
-    model; opt_state: optimiser state (action group only); kl_coef: [] current KL coefficient;
-    key: PRNG key; iteration: [] int32."""
+    params: the policy being fine-tuned; ref_params: the frozen base policy (the iteration reads only
+    its action group: its encoders and backbone are params', frozen); value_params: the value model;
+    opt_state: optimiser state (action group only); kl_coef: [] current KL coefficient; key: PRNG key;
+    iteration: [] int32."""
 
     params: dict
     ref_params: dict

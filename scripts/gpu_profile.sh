@@ -5,6 +5,9 @@
 # task_rules, episode_end, policy; value_scoring, ppo_update in the iteration):
 #   N=4096 T=25 bash scripts/gpu_profile.sh
 # Writes $OUT/profile.json and, when under 15 MB, each benchmark's perfetto trace (ui.perfetto.dev).
+# At the fine-tuning horizon profile one benchmark a call (WHAT=iteration T=360 N=1024 LIMIT=500): in
+# session 49 (H100) the env's traced call at 1,024 x 360 alone took 150 s under CUPTI, and the
+# iteration's compile and traced call did not fit in the rest of a 400 s LIMIT.
 set -uo pipefail
 export RFTF_MJX_IMPL=${RFTF_MJX_IMPL:-jax} PYTHONUNBUFFERED=1
 prof=/tmp/rftf_profile

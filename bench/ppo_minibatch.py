@@ -26,25 +26,25 @@ import benchlib  # noqa: F401  (puts the repo root on sys.path)
 import jax
 import jax.numpy as jnp
 
-from rftf_jax import distributions, models
+from rftf_jax import distributions, finetune, models
 
 
 def programs(cfg: models.ModelConfig, params: dict, x: models.PolicyInput, actions: jax.Array):
     """The three jitted functions and their arguments: {name: (fn, args)}."""
-    frozen = {k: v for k, v in params.items() if k != "action"}
+    trainable, frozen = models.split_trainable(params, finetune.TRAINABLE)
 
     def full_loss(p, x, a):
         return -distributions.action_log_prob(*models.policy_apply(p, x, cfg), a).mean()
 
-    def action_loss(action_params, ctx, a):
-        out = models.action_head_apply({**frozen, "action": action_params}, ctx, cfg)
+    def action_loss(trainable, ctx, a):
+        out = models.action_head_apply({**frozen, **trainable}, ctx, cfg)
         return -distributions.action_log_prob(*out, a).mean()
 
     context = jax.jit(lambda p, x: jax.lax.stop_gradient(models.encode_context(p, x, cfg)))
     ctx = context(params, x)
     return {
         "full": (jax.jit(jax.value_and_grad(full_loss)), (params, x, actions)),
-        "action": (jax.jit(jax.value_and_grad(action_loss)), (params["action"], ctx, actions)),
+        "action": (jax.jit(jax.value_and_grad(action_loss)), (trainable, ctx, actions)),
         "context": (context, (params, x)),
     }
 
@@ -69,16 +69,13 @@ def main(argv=None) -> dict:
     actions = jnp.concatenate([arm, jnp.ones((args.batch, 1))], axis=1)
     rows, grads = [], {}
     for name, (fn, fn_args) in programs(cfg, params, x, actions).items():
-        out = {}
-
-        def count(o, out=out):
-            out["value"] = o
-            return args.batch
-
-        row = benchlib.time_program(fn, fn_args, count=count, reps=args.reps)
+        # `check` sees the last call's output: the gradients, kept out of the row
+        row = benchlib.time_program(
+            fn, fn_args, count=lambda _: args.batch, reps=args.reps, check=lambda o: {"out": o}
+        )
+        out = row.pop("out")
         if name != "context":
-            grad = out["value"][1]
-            grads[name] = grad["action"] if name == "full" else grad
+            grads[name] = models.split_trainable(out[1], finetune.TRAINABLE)[0]
         rows.append({"program": name, "batch": args.batch, **row})
         print(f"{name:8s} {1000 * row['best_s']:9.1f} ms (compile {row['compile_s']:.1f} s)", flush=True)
     diff = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), grads["full"], grads["action"])

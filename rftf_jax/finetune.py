@@ -33,6 +33,7 @@ from rftf_jax.envs.playtable import PlaytableEnv
 from rftf_jax.tasks import instructions, symbolic
 
 EXAMPLES = 4  # episodes of each outcome whose values an iteration returns for plots
+TRAINABLE = ("action",)  # the parameter groups fine-tuning trains (`models.GROUPS`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,7 +103,7 @@ class FinetuneState:
 def make_optimizer(cfg: FinetuneConfig, params: dict, lr: jax.Array | float | None = None):
     """Adam on the action group (the rest frozen), at `lr` (default cfg.lr; the compiled iteration
     passes its lr argument here, a traced scalar: Adam's state does not depend on it)."""
-    return models.freeze_optimizer(optax.adam(cfg.lr if lr is None else lr), params, ("action",))
+    return models.freeze_optimizer(optax.adam(cfg.lr if lr is None else lr), params, TRAINABLE)
 
 
 # One program per tree, not one eager copy per leaf shape (each a compile, on a GPU too).
@@ -207,23 +208,24 @@ def make_train_iteration(
         # Only the action group learns, and the base policy shares the frozen encoders and backbone,
         # so one context pass serves the old and the base log-probabilities and every minibatch, and
         # a minibatch differentiates the action tokens' path alone (`models.Context`).
-        frozen = {k: v for k, v in state.params.items() if k != "action"}
+        trainable_of = lambda p: models.split_trainable(p, TRAINABLE)[0]
+        _, frozen = models.split_trainable(state.params, TRAINABLE)
         with jax.named_scope("context"):
             ctx_all = shard(jax.lax.stop_gradient(models.encode_context(state.params, x_all, mcfg)))
 
-        def logp_of(action_params, ctx, a):
-            out = models.action_head_apply({**frozen, "action": action_params}, ctx, mcfg)
+        def logp_of(trainable, ctx, a):
+            out = models.action_head_apply({**frozen, **trainable}, ctx, mcfg)
             return distributions.action_log_prob(*out, a)
 
-        logp_old = jax.lax.stop_gradient(logp_of(state.params["action"], ctx_all, actions))
-        logp_ref = jax.lax.stop_gradient(logp_of(state.ref_params["action"], ctx_all, actions))
+        logp_old = jax.lax.stop_gradient(logp_of(trainable_of(state.params), ctx_all, actions))
+        logp_ref = jax.lax.stop_gradient(logp_of(trainable_of(state.ref_params), ctx_all, actions))
         flat_adv, flat_valid = shard((adv_used.reshape(n_steps), act_valid.reshape(n_steps)))
         tx = make_optimizer(cfg, state.params, lr)
         zero_frozen = jax.tree.map(jnp.zeros_like, frozen)  # the optimiser takes the whole tree
 
-        def loss_fn(action_params, mb):
+        def loss_fn(trainable, mb):
             ctx, a, lo, lr_, ad, m = mb
-            logp = logp_of(action_params, ctx, a)
+            logp = logp_of(trainable, ctx, a)
             surr, sm = ppo.clipped_surrogate(logp, lo, ad, m, cfg.clip_eps)
             kl = ppo.kl_to_reference(logp, lr_, m, cfg.kl_estimator)
             return surr + state.kl_coef * kl, (kl, sm.clip_fraction)
@@ -238,8 +240,8 @@ def make_train_iteration(
                 mb = (take(ctx_all), actions[ix], logp_old[ix], logp_ref[ix], flat_adv[ix], flat_valid[ix])
                 mb = shard(mb)  # each device differentiates its part; XLA all-reduces the gradient
                 grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-                (loss, (kl, clip)), g_action = grad_fn(params["action"], mb)
-                updates, opt_state = tx.update({**zero_frozen, "action": g_action}, opt_state, params)
+                (loss, (kl, clip)), grads = grad_fn(trainable_of(params), mb)
+                updates, opt_state = tx.update({**zero_frozen, **grads}, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), (loss, kl, clip)
 
             return jax.lax.scan(minibatch, (params, opt_state), perm)

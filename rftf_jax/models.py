@@ -447,10 +447,6 @@ def query_features(backbone: Params, ctx: Context, queries: Array, cfg: ModelCon
     return _layer_norm(backbone["ln_final"], xq)
 
 
-def _features(params: Params, x: PolicyInput, queries: Array, cfg: ModelConfig) -> Array:
-    return query_features(params["backbone"], encode_context(params, x, cfg), queries, cfg)
-
-
 def init_policy(key: Array, cfg: ModelConfig = ModelConfig()) -> Params:
     """Fresh policy params {"encoders", "backbone", "action": {"tokens", "head"}} (jitted)."""
     return _init_policy(key, cfg)
@@ -524,7 +520,7 @@ def action_head_apply(
 
 def value_apply(params: Params, x: PolicyInput, cfg: ModelConfig = ModelConfig()) -> Array:
     """Value scores [B] (needs "encoders", "backbone", "value")."""
-    feats = _features(params, x, params["value"]["tokens"], cfg)
+    feats = query_features(params["backbone"], encode_context(params, x, cfg), params["value"]["tokens"], cfg)
     return ValueHead(cfg).apply({"params": params["value"]["head"]}, feats)
 
 

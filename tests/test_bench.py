@@ -4,6 +4,7 @@ compile MJX for about a minute on a CPU; they run with RFTF_BENCH_SLOW=1."""
 
 import json
 import os
+import subprocess
 import sys
 import textwrap
 import xml.dom.minidom
@@ -17,6 +18,16 @@ sys.path.insert(0, str(BENCH))
 import benchlib  # noqa: E402
 import pipeline  # noqa: E402
 import plot  # noqa: E402
+
+
+def _run_bench(script: str, argv: list[str], out: Path, timeout: int = 600) -> dict:
+    """Run bench/<script> with argv in a fresh process (its own JAX start, as a user runs it); its
+    exit status must be 0; returns the JSON it wrote to `out`."""
+    done = subprocess.run([sys.executable, str(BENCH / script), *argv], capture_output=True, text=True,
+                          timeout=timeout)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(out.read_text())
+
 
 ROW_KEYS = {
     "what",
@@ -280,14 +291,9 @@ def test_rollout_and_iteration_benchmarks(ctx, what):
 def test_finetune_budget_runs_its_ahead_of_time_iteration(tmp_path):
     """bench/finetune_budget.py end to end at 2 envs x 3 steps: the ahead-of-time compiled iteration is
     called as the jitted one is (this broke on the GPU once, when the scene set became an argument)."""
-    import subprocess
-
     out = tmp_path / "budget.json"
     argv = ["--tiny", "--episodes", "2", "--num-envs", "2", "--horizon", "3", "--out", str(out)]
-    done = subprocess.run([sys.executable, str(BENCH / "finetune_budget.py"), *argv],
-                          capture_output=True, text=True, timeout=600)  # fmt: skip
-    assert done.returncode == 0, done.stderr[-2000:]
-    result = json.loads(out.read_text())
+    result = _run_bench("finetune_budget.py", argv, out)
     assert result["env_steps"] >= 2 and result["end_to_end_s"] > 0
     assert list(result["setup_phases"]) == ["env", "params", "iteration", "state"]
     assert result["setup_phases"]["params"]["backend_compiles"] >= 1  # the init, compiled in the process
@@ -299,16 +305,11 @@ def test_eval_chains_precompiles_the_evaluator_it_runs(tmp_path):
     when the start program began taking per-chain keys, lengths and phrasings). Both chains fail
     their first subtask at the limit, after the settling steps, inside the second chunk, which
     stops there."""
-    import subprocess
-
     from rftf_jax.rollout import SETTLE_STEPS
 
     out = tmp_path / "eval.json"
     argv = ["--tiny", "--num-sequences", "2", "--max-steps", "4", "--out", str(out)]
-    done = subprocess.run([sys.executable, str(BENCH / "eval_chains.py"), *argv],
-                          capture_output=True, text=True, timeout=600)  # fmt: skip
-    assert done.returncode == 0, done.stderr[-2000:]
-    result = json.loads(out.read_text())
+    result = _run_bench("eval_chains.py", argv, out)
     assert result["compile"]["precompiled"] is True
     assert result["results"]["avg_len"] == 0.0
     assert result["steps_run"] == SETTLE_STEPS + 4
@@ -318,14 +319,9 @@ def test_eval_chains_precompiles_the_evaluator_it_runs(tmp_path):
 def test_eager_compile_counts_each_ways_programs(tmp_path):
     """bench/eager_compile.py: device_put of new shapes compiles nothing, an eager cast one program
     a shape; the JSON has a row per way."""
-    import subprocess
-
     out = tmp_path / "eager.json"
     argv = ["--shapes", "3", "--out", str(out)]
-    done = subprocess.run([sys.executable, str(BENCH / "eager_compile.py"), *argv],
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert done.returncode == 0, done.stderr[-2000:]
-    rows = {r["way"]: r for r in json.loads(out.read_text())["rows"]}
+    rows = {r["way"]: r for r in _run_bench("eager_compile.py", argv, out, timeout=300)["rows"]}
     assert rows["jax.device_put"]["backend_compiles"] == 0
     assert rows["device_put + astype(bfloat16)"]["backend_compiles"] == 3
     assert all(r["shapes"] == 3 and r["ms_each"] >= 0 for r in rows.values())
@@ -334,14 +330,9 @@ def test_eager_compile_counts_each_ways_programs(tmp_path):
 def test_ppo_minibatch_times_both_gradients_and_checks_they_agree(tmp_path):
     """bench/ppo_minibatch.py at the tiny model: a row per program, and the action group's gradient
     on the fixed context is the full gradient's action part."""
-    import subprocess
-
     out = tmp_path / "mb.json"
     argv = ["--tiny", "--batch", "8", "--reps", "1", "--out", str(out)]
-    done = subprocess.run([sys.executable, str(BENCH / "ppo_minibatch.py"), *argv],
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert done.returncode == 0, done.stderr[-2000:]
-    result = json.loads(out.read_text())
+    result = _run_bench("ppo_minibatch.py", argv, out, timeout=300)
     assert [r["program"] for r in result["rows"]] == ["full", "action", "context"]
     assert all(r["batch"] == 8 and r["best_s"] > 0 for r in result["rows"])
     assert result["max_abs_grad_diff"] < 1e-4
@@ -350,14 +341,9 @@ def test_ppo_minibatch_times_both_gradients_and_checks_they_agree(tmp_path):
 def test_expert_chains_reports_every_failure(tmp_path):
     """bench/expert_chains.py at 2 chains x 3 steps a subtask: nothing can succeed that fast, so each
     chain fails its first subtask, and each failure is reported with the state it failed in."""
-    import subprocess
-
     out = tmp_path / "chains.json"
     argv = ["--num-sequences", "2", "--max-steps", "3", "--out", str(out)]
-    done = subprocess.run([sys.executable, str(BENCH / "expert_chains.py"), *argv],
-                          capture_output=True, text=True, timeout=600)  # fmt: skip
-    assert done.returncode == 0, done.stderr[-2000:]
-    result = json.loads(out.read_text())
+    result = _run_bench("expert_chains.py", argv, out)
     assert result["avg_len"] == 0.0
     assert [r["index"] for r in result["failures"]] == [0, 0]
     assert {r["prev"] for r in result["failures"]} == {"(reset)"}

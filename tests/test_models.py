@@ -143,15 +143,13 @@ def test_the_action_gradient_on_a_fixed_context_is_the_full_gradients_action_par
         return -dist.action_log_prob(*models.policy_apply(p, batch, CFG), action).mean()
 
     ctx = models.encode_context(params, batch, CFG)
-    frozen = {k: v for k, v in params.items() if k != "action"}
+    trainable, frozen = models.split_trainable(params)
 
-    def action_loss(a):
-        return -dist.action_log_prob(
-            *models.action_head_apply({**frozen, "action": a}, ctx, CFG), action
-        ).mean()
+    def action_loss(t):
+        return -dist.action_log_prob(*models.action_head_apply({**frozen, **t}, ctx, CFG), action).mean()
 
-    want = jax.grad(full_loss)(params)["action"]
-    got = jax.grad(action_loss)(params["action"])
+    want = models.split_trainable(jax.grad(full_loss)(params))[0]
+    got = jax.grad(action_loss)(trainable)
     assert max(float(jnp.abs(w).max()) for w in jax.tree.leaves(want)) > 1e-3  # not a trivial zero
     jax.tree.map(lambda g, w: np.testing.assert_allclose(g, w, atol=1e-5, rtol=1e-4), got, want)
 
